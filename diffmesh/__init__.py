@@ -1,0 +1,68 @@
+"""diffmesh: differentiable Optimal Delaunay Triangulation and CVT in JAX.
+
+Importing diffmesh turns on 64-bit floats in JAX (set ``jax.config.update(
+"jax_enable_x64", False)`` afterwards to work in float32; every function follows the dtype
+of the mesh points).
+"""
+
+import jax as _jax
+
+
+_jax.config.update("jax_enable_x64", True)
+
+from . import io as io
+from ._delaunay import delaunay as delaunay, lower_hull_triangles as lower_hull_triangles
+from ._domain import (
+    disk as disk,
+    l_shape as l_shape,
+    Polygon as Polygon,
+    rectangle as rectangle,
+    square_with_hole as square_with_hole,
+    unit_square as unit_square,
+)
+from ._flip import (
+    count_illegal as count_illegal,
+    DEFAULT_RTOL as DEFAULT_RTOL,
+    flip_pass as flip_pass,
+    flip_to_delaunay as flip_to_delaunay,
+    flip_to_delaunay_reference as flip_to_delaunay_reference,
+    is_illegal as is_illegal,
+)
+from ._functions import (
+    AbstractConvexFunction as AbstractConvexFunction,
+    ConvexFunction as ConvexFunction,
+    ExpSquaredNorm as ExpSquaredNorm,
+    QuadraticForm as QuadraticForm,
+    SquaredNorm as SquaredNorm,
+)
+from ._geometry import (
+    circumcenters as circumcenters,
+    lifted_orient as lifted_orient,
+    orient2d as orient2d,
+    signed_areas as signed_areas,
+)
+from ._hull import convex_hull as convex_hull
+from ._initial import boundary_points as boundary_points, initial_mesh as initial_mesh
+from ._mesh import check_mesh as check_mesh, Mesh as Mesh, VertexKind as VertexKind
+from ._metrics import (
+    angles as angles,
+    circumradii as circumradii,
+    count_inverted as count_inverted,
+    edge_lengths as edge_lengths,
+    interpolation_error as interpolation_error,
+    is_self_centered as is_self_centered,
+    max_angle as max_angle,
+    max_min_containment_radius as max_min_containment_radius,
+    mesh_quality as mesh_quality,
+    min_angle as min_angle,
+    min_containment_radius as min_containment_radius,
+    power_function as power_function,
+    radius_ratio as radius_ratio,
+    triangle_areas as triangle_areas,
+    weighted_edge_sum as weighted_edge_sum,
+)
+from ._quadrature import integrate as integrate, triangle_quadrature as triangle_quadrature
+from .io import read_mesh as read_mesh, write_mesh as write_mesh
+
+
+__version__ = "0.1.0"

@@ -1,0 +1,301 @@
+"""Lawson edge flips: a parallel, jit-compiled implementation and a sequential oracle.
+
+One pass (``000_6d9cd82716772d5f.txt`` "The Lawson Flip algorithm"):
+
+1. every unconstrained interior edge is tested: with $t = (a, b, c)$ and the triangle
+   $s$ across edge $bc$ holding the fourth point $d$, the edge is *illegal* when the
+   lifted $d'$ lies strictly below the plane through $a', b', c'$ (the in-circle test for
+   $u=\\|x\\|^2$; the lifted-plane test of ``002_37b963742fc69a97.txt`` §2, Theorem 2.6 for
+   a convex $u$ and Theorem 2.4 for $x^T H x$) and the quadrilateral $abdc$ is strictly
+   convex;
+2. a conflict-free batch is chosen: each triangle votes for its illegal edge of smallest
+   pseudo-random priority, and an edge is flipped when both of its triangles voted for
+   it. The globally smallest candidate always wins both votes, so every pass with a
+   violation flips at least one edge; the priorities are re-hashed every pass so chains
+   of candidates do not serialise;
+3. the whole batch is flipped at once (the two triangle rows are rewritten in place, so
+   the triangle count is unchanged) and adjacency is repaired with one vectorised remap.
+
+Passes repeat in a `lax.while_loop` until none remains. Every flip lowers the lifted
+surface strictly, so an edge once flipped away never returns and at most
+$\\binom{n}{2}$ flips happen in total (seed 000, "Termination"); a batch of disjoint flips
+is a sequence of such flips. Ties (relative to `rtol`) are never flipped, so the loop also
+ends on cocircular input.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Int
+
+from ._functions import AbstractConvexFunction, as_convex_function
+from ._geometry import lifted_orient, orient2d
+from ._mesh import Mesh
+
+
+DEFAULT_RTOL = 1e-10
+"""Relative tolerance of the flip predicates: a determinant must exceed `rtol` times its
+permanent. Large enough that scaling the coordinates by $10^{\\pm 6}$ or shifting them by
+$10^3$ does not change a decision, small enough to be far below any real violation."""
+
+_NEXT = jnp.array([1, 2, 0], dtype=jnp.int32)
+_PREV = jnp.array([2, 0, 1], dtype=jnp.int32)
+
+
+def _hash32(x: Array) -> Array:
+    """A 32-bit integer mix (lowbias32), elementwise on uint32."""
+    x = x ^ (x >> jnp.uint32(16))
+    x = x * jnp.uint32(0x7FEB352D)
+    x = x ^ (x >> jnp.uint32(15))
+    x = x * jnp.uint32(0x846CA68B)
+    return x ^ (x >> jnp.uint32(16))
+
+
+def is_illegal(a, b, c, d, lift: AbstractConvexFunction, rtol):
+    """Whether edge $bc$ of $t=(a,b,c)$, with opposite point $d$, must be flipped.
+
+    Illegal means: $d'$ strictly below the lifted plane of $t$ (beyond `rtol`) and both
+    triangles after the flip, $(a, b, d)$ and $(a, d, c)$, strictly counter-clockwise.
+    Works on NumPy and JAX arrays of shape `(..., 2)` alike.
+    """
+    det, perm = lifted_orient(a, b, c, d, lift.bregman(a, d), lift.bregman(b, d), lift.bregman(c, d))
+    o1, p1 = orient2d(a, b, d)
+    o2, p2 = orient2d(a, d, c)
+    return (det > rtol * perm) & (o1 > rtol * p1) & (o2 > rtol * p2)
+
+
+def _edge_view(tri, nbr):
+    """For every half-edge $(t, k)$: the quad $a, b, c, d$, the neighbour $s$ and its slot $j$."""
+    T = tri.shape[0]
+    t = jnp.broadcast_to(jnp.arange(T, dtype=jnp.int32)[:, None], (T, 3))
+    s = nbr
+    s_safe = jnp.maximum(s, 0)
+    j = jnp.argmax(nbr[s_safe] == t[:, :, None], axis=-1).astype(jnp.int32)
+    a = tri
+    b = tri[:, _NEXT]
+    c = tri[:, _PREV]
+    d = tri[s_safe, j]
+    return t, s, j, a, b, c, d
+
+
+def _flip_pass(mesh: Mesh, lift: AbstractConvexFunction, rtol, pass_index):
+    tri = mesh.triangles
+    nbr = mesh.neighbors
+    con = mesh.constrained
+    pts = mesh.points
+    T = tri.shape[0]
+    t, s, j, a, b, c, d = _edge_view(tri, nbr)
+    owner = (s >= 0) & (t < s) & ~con
+    illegal = is_illegal(pts[a], pts[b], pts[c], pts[d], lift, rtol)
+    cand = (owner & illegal).reshape(-1)
+
+    # Conflict-free batch: lexicographic (hash, edge id) vote of each triangle.
+    eid = jnp.arange(3 * T, dtype=jnp.int32)
+    salt = jnp.asarray(pass_index, dtype=jnp.uint32) * jnp.uint32(0x9E3779B9)
+    h = _hash32(eid.astype(jnp.uint32) ^ salt)
+    big_h = jnp.uint32(0xFFFFFFFF)
+    h = jnp.where(cand, h, big_h)
+    tf = t.reshape(-1)
+    sf = jnp.where(cand, s.reshape(-1), T)  # T is out of range: dropped by the scatters
+    tf_c = jnp.where(cand, tf, T)
+    best_h = jnp.full(T, big_h).at[tf_c].min(h, mode="drop").at[sf].min(h, mode="drop")
+    big_i = jnp.int32(3 * T)
+    wins_h = cand & (best_h[jnp.minimum(tf, T - 1)] == h) & (best_h[jnp.minimum(sf, T - 1)] == h)
+    id_t = jnp.where(cand & (best_h[jnp.minimum(tf, T - 1)] == h), eid, big_i)
+    id_s = jnp.where(cand & (best_h[jnp.minimum(sf, T - 1)] == h), eid, big_i)
+    best_i = jnp.full(T, big_i).at[tf_c].min(id_t, mode="drop").at[sf].min(id_s, mode="drop")
+    sel = wins_h & (best_i[jnp.minimum(tf, T - 1)] == eid) & (best_i[jnp.minimum(sf, T - 1)] == eid)
+    n_sel = jnp.sum(sel, dtype=jnp.int32)
+
+    # New rows. t: (a, b, c), s: (d, c, b) rotated by j. After the flip
+    # t' = (a, b, d), s' = (d, c, a); outer neighbours move with their edges.
+    k = jnp.tile(jnp.arange(3, dtype=jnp.int32), T)
+    sflat = jnp.maximum(s.reshape(-1), 0)
+    jflat = j.reshape(-1)
+    af, bf, cf, df = a.reshape(-1), b.reshape(-1), c.reshape(-1), d.reshape(-1)
+    n_ab = nbr[tf, _PREV[k]]
+    n_ca = nbr[tf, _NEXT[k]]
+    n_bd = nbr[sflat, _NEXT[jflat]]
+    n_dc = nbr[sflat, _PREV[jflat]]
+    c_ab = con[tf, _PREV[k]]
+    c_ca = con[tf, _NEXT[k]]
+    c_bd = con[sflat, _NEXT[jflat]]
+    c_dc = con[sflat, _PREV[jflat]]
+    new_t = jnp.stack([af, bf, df], axis=-1)
+    new_s = jnp.stack([df, cf, af], axis=-1)
+    nb_t = jnp.stack([n_bd, sflat, n_ab], axis=-1)
+    nb_s = jnp.stack([n_ca, tf, n_dc], axis=-1)
+    false = jnp.zeros_like(c_ab)
+    cn_t = jnp.stack([c_bd, false, c_ab], axis=-1)
+    cn_s = jnp.stack([c_ca, false, c_dc], axis=-1)
+    it = jnp.where(sel, tf, T)
+    is_ = jnp.where(sel, sflat, T)
+    tri = tri.at[it].set(new_t, mode="drop").at[is_].set(new_s, mode="drop")
+    nbr = nbr.at[it].set(nb_t, mode="drop").at[is_].set(nb_s, mode="drop")
+    con = con.at[it].set(cn_t, mode="drop").at[is_].set(cn_s, mode="drop")
+
+    # Repair: a reference to a flipped triangle x stays if x still holds the shared edge,
+    # otherwise the edge moved to x's partner. This also fixes the rows written above,
+    # which were filled with pre-flip ids.
+    partner = jnp.full(T, -1, dtype=jnp.int32).at[it].set(sflat, mode="drop")
+    partner = partner.at[is_].set(tf, mode="drop")
+    x = nbr
+    xs = jnp.maximum(x, 0)
+    moved = (x >= 0) & (partner[xs] >= 0)
+    e0 = tri[:, _NEXT][:, :, None]
+    e1 = tri[:, _PREV][:, :, None]
+    rows = tri[xs]
+    holds = jnp.any(rows == e0, axis=-1) & jnp.any(rows == e1, axis=-1)
+    nbr = jnp.where(moved & ~holds, partner[xs], x)
+    new = Mesh(
+        points=mesh.points,
+        triangles=tri,
+        neighbors=nbr,
+        constrained=con,
+        vertex_kind=mesh.vertex_kind,
+        vertex_segment=mesh.vertex_segment,
+        segments=mesh.segments,
+    )
+    return new, n_sel
+
+
+def count_illegal(mesh: Mesh, lift=None, *, rtol: float = DEFAULT_RTOL) -> Int[Array, ""]:
+    """Number of unconstrained interior edges that are not locally Delaunay for `lift`.
+
+    Zero means the mesh is Delaunay (for `lift`): locally Delaunay everywhere is globally
+    Delaunay (``000_6d9cd82716772d5f.txt`` "The result is a DT").
+    """
+    lift = as_convex_function(lift)
+    return _count_illegal(mesh, lift, jnp.asarray(rtol, dtype=mesh.points.dtype))
+
+
+@eqx.filter_jit
+def _count_illegal(mesh, lift, rtol):
+    t, s, _, a, b, c, d = _edge_view(mesh.triangles, mesh.neighbors)
+    pts = mesh.points
+    owner = (s >= 0) & (t < s) & ~mesh.constrained
+    return jnp.sum(owner & is_illegal(pts[a], pts[b], pts[c], pts[d], lift, rtol), dtype=jnp.int32)
+
+
+def flip_pass(
+    mesh: Mesh, lift=None, *, rtol: float = DEFAULT_RTOL, pass_index: int = 0
+) -> tuple[Mesh, Int[Array, ""]]:
+    """One parallel Lawson pass: flip a conflict-free batch of illegal edges.
+
+    **Arguments:**
+
+    - `mesh`: the triangulation.
+    - `lift`: `None` (Delaunay, $u = \\|x\\|^2$), a `(2, 2)` matrix $H$ ($DT_H$), an
+      `AbstractConvexFunction` or a convex callable ($DT_u$).
+    - `rtol`: relative tolerance of the predicates; ties are never flipped.
+    - `pass_index`: salt of the batch priorities (use a new value per pass).
+
+    **Returns:** `(mesh, n_flipped)`, the same shapes as the input.
+    """
+    lift = as_convex_function(lift)
+    dtype = mesh.points.dtype
+    return _jit_flip_pass(mesh, lift, jnp.asarray(rtol, dtype=dtype), jnp.asarray(pass_index))
+
+
+@eqx.filter_jit
+def _jit_flip_pass(mesh, lift, rtol, pass_index):
+    return _flip_pass(mesh, lift, rtol, pass_index)
+
+
+def flip_to_delaunay(
+    mesh: Mesh,
+    lift=None,
+    *,
+    rtol: float = DEFAULT_RTOL,
+    max_passes: int | None = None,
+) -> tuple[Mesh, Int[Array, ""]]:
+    """Flip until every unconstrained edge is locally Delaunay (jit-compiled Lawson flips).
+
+    For $u = \\|x\\|^2$ the result is the (constrained) Delaunay triangulation of the
+    points (``000_6d9cd82716772d5f.txt``, Theorem of "The Lawson Flip algorithm"); for a
+    convex $u$ or a metric $H$, the lifted-plane criterion gives $DT_u$ / $DT_H$
+    (``002_37b963742fc69a97.txt`` §2, Theorems 2.4 and 2.6). Compiles once per mesh shape
+    and lift type; connectivity changes never retrace.
+
+    **Arguments:**
+
+    - `mesh`: any valid triangulation.
+    - `lift`: as in `flip_pass`.
+    - `rtol`: relative tolerance of the predicates.
+    - `max_passes`: safety cap on the number of passes (default: $3T + 100$; never reached
+      in exact arithmetic since each pass flips at least one edge and the flips are
+      bounded by $\\binom{n}{2}$).
+
+    **Returns:** `(mesh, n_flips)` with `n_flips` the total number of flips.
+    """
+    lift = as_convex_function(lift)
+    if max_passes is None:
+        max_passes = 3 * mesh.n_triangles + 100
+    if not (isinstance(rtol, float | int) and rtol >= 0):
+        raise ValueError(f"`rtol` must be a non-negative number, got {rtol!r}.")
+    dtype = mesh.points.dtype
+    return _flip_loop(mesh, lift, jnp.asarray(rtol, dtype=dtype), jnp.asarray(max_passes))
+
+
+@eqx.filter_jit
+def _flip_loop(mesh, lift, rtol, max_passes):
+    def cond(carry):
+        _, last, passes, _ = carry
+        return (last > 0) & (passes < max_passes)
+
+    def body(carry):
+        m, _, passes, total = carry
+        m, n = _flip_pass(m, lift, rtol, passes)
+        return m, n, passes + 1, total + n
+
+    init = (mesh, jnp.int32(1), jnp.asarray(0, dtype=max_passes.dtype), jnp.int32(0))
+    mesh, _, _, total = jax.lax.while_loop(cond, body, init)
+    return mesh, total
+
+
+def flip_to_delaunay_reference(mesh: Mesh, lift=None, *, rtol: float = DEFAULT_RTOL):
+    """Plain sequential Lawson flips on the host: the test oracle for `flip_to_delaunay`.
+
+    A stack of edges; an illegal edge is flipped and the four outer edges of its
+    quadrilateral are pushed again. Same predicate as the parallel version.
+
+    **Returns:** `(triangles, n_flips)` with `triangles` a NumPy `(n_triangles, 3)` array.
+    """
+    lift = as_convex_function(lift)
+    pts = np.asarray(mesh.points)
+    tris = [tuple(int(v) for v in row) for row in np.asarray(mesh.triangles)]
+    constrained = {tuple(sorted(e)) for e in mesh.constrained_edges().tolist()}
+    # directed edge (u, v) -> triangle index holding it with the interior on its left
+    owner: dict[tuple[int, int], int] = {}
+    for ti, (p, q, r) in enumerate(tris):
+        owner[(p, q)] = ti
+        owner[(q, r)] = ti
+        owner[(r, p)] = ti
+    stack = [e for e in owner if e[0] < e[1]]
+    flips = 0
+    while stack:
+        b, c = stack.pop()
+        if (b, c) not in owner or (c, b) not in owner or tuple(sorted((b, c))) in constrained:
+            continue
+        t = owner[(b, c)]
+        s = owner[(c, b)]
+        a = next(v for v in tris[t] if v not in (b, c))
+        d = next(v for v in tris[s] if v not in (b, c))
+        if not bool(is_illegal(pts[a], pts[b], pts[c], pts[d], lift, rtol)):
+            continue
+        for e in ((a, b), (b, c), (c, a)):
+            owner.pop(e, None)
+        for e in ((d, c), (c, b), (b, d)):
+            owner.pop(e, None)
+        tris[t] = (a, b, d)
+        tris[s] = (d, c, a)
+        for e in ((a, b), (b, d), (d, a)):
+            owner[e] = t
+        for e in ((d, c), (c, a), (a, d)):
+            owner[e] = s
+        flips += 1
+        stack.extend([(a, b), (b, d), (d, c), (c, a)])
+    return np.asarray(tris, dtype=np.int64), flips

@@ -1,0 +1,209 @@
+"""Mesh metrics, vectorised and jit-compatible.
+
+Shape quality (angles, radius ratio), validity (inverted / degenerate triangles), Rajan's
+power-function quantities (``001_29beb783ef663dcb.txt`` §2 and Theorems 2, 4, 5) and the
+interpolation error $Q(\\mathcal{T}, f, p)$ of ``002_37b963742fc69a97.txt`` Definition 2.2.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from ._functions import QuadraticForm, SquaredNorm
+from ._geometry import circumcenters, orient2d, signed_areas, triangle_corners
+from ._mesh import Mesh
+from ._quadrature import quadrature_points
+
+
+def triangle_areas(mesh: Mesh) -> Float[Array, " n_triangles"]:
+    """Signed area of every triangle (positive when counter-clockwise)."""
+    return signed_areas(mesh.points, mesh.triangles)
+
+
+def edge_lengths(mesh: Mesh) -> Float[Array, "n_triangles 3"]:
+    """Length of the edge opposite each corner, $\\ell_{tk} = |p_{k+1} - p_{k+2}|$."""
+    p0, p1, p2 = triangle_corners(mesh.points, mesh.triangles)
+    return jnp.stack(
+        [jnp.linalg.norm(p2 - p1, axis=-1), jnp.linalg.norm(p0 - p2, axis=-1),
+         jnp.linalg.norm(p1 - p0, axis=-1)],
+        axis=-1,
+    )
+
+
+def angles(mesh: Mesh, *, degrees: bool = False) -> Float[Array, "n_triangles 3"]:
+    """Interior angle at each corner, by $\\operatorname{atan2}(|u\\times v|, u\\cdot v)$."""
+    p = mesh.points[mesh.triangles]
+    u = jnp.roll(p, -1, axis=1) - p
+    v = jnp.roll(p, 1, axis=1) - p
+    cross = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+    ang = jnp.arctan2(jnp.abs(cross), jnp.sum(u * v, axis=-1))
+    return jnp.degrees(ang) if degrees else ang
+
+
+def min_angle(mesh: Mesh, *, degrees: bool = False) -> Float[Array, ""]:
+    """Smallest interior angle of the mesh."""
+    return jnp.min(angles(mesh, degrees=degrees))
+
+
+def max_angle(mesh: Mesh, *, degrees: bool = False) -> Float[Array, ""]:
+    """Largest interior angle of the mesh."""
+    return jnp.max(angles(mesh, degrees=degrees))
+
+
+def radius_ratio(mesh: Mesh) -> Float[Array, " n_triangles"]:
+    """$2r/R$ per triangle (1 for equilateral, 0 for degenerate).
+
+    $r = 2|\\tau|/(a+b+c)$, $R = abc/(4|\\tau|)$, so $2r/R = 16|\\tau|^2 / ((a+b+c)\\,abc)$.
+    """
+    ell = edge_lengths(mesh)
+    area = triangle_areas(mesh)
+    return 16.0 * area * area / (jnp.sum(ell, axis=-1) * jnp.prod(ell, axis=-1))
+
+
+def count_inverted(mesh: Mesh, *, rtol: float = 1e-12) -> Int[Array, ""]:
+    """Number of triangles that are inverted (clockwise) or degenerate.
+
+    A triangle counts when its orientation determinant is at most `rtol` times its
+    permanent, a scale-free threshold.
+    """
+    p0, p1, p2 = triangle_corners(mesh.points, mesh.triangles)
+    det, perm = orient2d(p0, p1, p2)
+    return jnp.sum(det <= rtol * perm, dtype=jnp.int32)
+
+
+def circumradii(mesh: Mesh) -> Float[Array, " n_triangles"]:
+    """Circumradius $R = abc / (4|\\tau|)$ of every triangle."""
+    ell = edge_lengths(mesh)
+    return jnp.prod(ell, axis=-1) / (4.0 * jnp.abs(triangle_areas(mesh)))
+
+
+def power_function(mesh: Mesh, x: Float[ArrayLike, "*batch 2"]) -> Float[Array, "*batch"]:
+    """Rajan's power function of each triangle, $F_\\tau(X) = R^2 - \\|X - X_c\\|^2$.
+
+    ``001_29beb783ef663dcb.txt`` §2, Lemma 1: minus the power of $X$ with respect to the
+    circumcircle; by Lemma 2, the height of the lifted triangle's plane above the
+    paraboloid at $X$. Positive inside the circumcircle.
+
+    **Arguments:** `x`: points of shape `(n_triangles, ..., 2)`, evaluated against the
+    triangle of the same leading index.
+    """
+    x = jnp.asarray(x)
+    xc = circumcenters(mesh.points, mesh.triangles)
+    r2 = jnp.sum((mesh.points[mesh.triangles[:, 0]] - xc) ** 2, axis=-1)
+    extra = x.ndim - 2
+    xc = xc.reshape(xc.shape[:1] + (1,) * extra + (2,))
+    r2 = r2.reshape(r2.shape + (1,) * extra)
+    return r2 - jnp.sum((x - xc) ** 2, axis=-1)
+
+
+def is_self_centered(mesh: Mesh, *, atol: float = 1e-12) -> Bool[Array, " n_triangles"]:
+    """Whether each triangle contains its circumcenter (in 2D: no obtuse angle).
+
+    ``001_29beb783ef663dcb.txt`` §1; Theorem 5: a triangulation of only self-centered
+    triangles is the Delaunay triangulation.
+    """
+    return jnp.all(angles(mesh) <= jnp.pi / 2 + atol, axis=-1)
+
+
+def min_containment_radius(mesh: Mesh) -> Float[Array, " n_triangles"]:
+    """Radius of the smallest disk containing each triangle.
+
+    The circumradius for a self-centered triangle, half the longest edge otherwise
+    (``001_29beb783ef663dcb.txt`` §2, Lemma 3 and Fig. 1).
+    """
+    longest = jnp.max(edge_lengths(mesh), axis=-1)
+    return jnp.where(is_self_centered(mesh, atol=0.0), circumradii(mesh), 0.5 * longest)
+
+
+def max_min_containment_radius(mesh: Mesh) -> Float[Array, ""]:
+    """$\\max_\\tau$ of the min-containment radius; the DT minimises it (Rajan, Theorem 2)."""
+    return jnp.max(min_containment_radius(mesh))
+
+
+def weighted_edge_sum(mesh: Mesh) -> Float[Array, ""]:
+    """$\\sum_e \\ell_e^2 \\sum_{\\tau \\ni e} |\\tau| = \\sum_\\tau |\\tau| \\sum_{e\\subset\\tau}\\ell_e^2$.
+
+    ``001_29beb783ef663dcb.txt`` Theorem 4: the Delaunay triangulation minimises this sum
+    (it is $(d+1)(d+2)\\int F$ by Lemma 5).
+    """
+    ell = edge_lengths(mesh)
+    return jnp.sum(jnp.abs(triangle_areas(mesh)) * jnp.sum(ell * ell, axis=-1))
+
+
+def interpolation_error(
+    mesh: Mesh, f, p: float = 1, *, degree: int = 6
+) -> Float[Array, ""]:
+    """$Q(\\mathcal{T}, f, p) = \\|f - f_{I,\\mathcal{T}}\\|_{L^p}$ for $p = 1, 2, \\infty$.
+
+    ``002_37b963742fc69a97.txt`` Definition 2.2. The $L^1$ and $L^2$ norms use
+    `triangle_quadrature(degree)` (exact for polynomial $f$ when `degree` is at least the
+    degree of $|f - f_I|^p$ and $f_I - f$ keeps one sign, as for convex $f$). The
+    $L^\\infty$ norm is exact for $\\|x\\|^2$ and $x^T H x$: there $f_I - f$ on $\\tau$ is the
+    power function, whose maximum over $\\tau$ is the squared min-containment radius
+    (``001_29beb783ef663dcb.txt`` Lemmas 2–3; in the metric of $H$ for $x^T H x$). For
+    other $f$ it is the maximum over the quadrature points and the barycentric lattice of
+    order `degree`.
+
+    **Arguments:**
+
+    - `mesh`: a `Mesh`.
+    - `f`: a function of points `(..., 2) -> (...)` (e.g. a `SquaredNorm()`).
+    - `p`: `1`, `2` or `jnp.inf`.
+    - `degree`: quadrature degree / lattice order.
+    """
+    if p not in (1, 2, float("inf")):
+        raise ValueError(f"`p` must be 1, 2 or inf, got {p!r}.")
+    if p == float("inf"):
+        if isinstance(f, SquaredNorm):
+            return max_min_containment_radius(mesh) ** 2
+        if isinstance(f, QuadraticForm):
+            # y = L^T x with H = L L^T turns x^T H x into |y|^2.
+            L = jnp.linalg.cholesky(f.H)
+            return max_min_containment_radius(mesh.with_points(mesh.points @ L)) ** 2
+        return _sup_error_sampled(mesh, f, degree)
+    x, wa = quadrature_points(mesh.points, mesh.triangles, degree)
+    bary = _barycentric_of(mesh, x)
+    fv = f(mesh.points)
+    f_i = jnp.einsum("tqk,tk->tq", bary, fv[mesh.triangles])
+    err = jnp.abs(f_i - f(x))
+    if p == 1:
+        return jnp.sum(jnp.abs(wa) * err)
+    return jnp.sqrt(jnp.sum(jnp.abs(wa) * err * err))
+
+
+def _barycentric_of(mesh, x):
+    p0, p1, p2 = triangle_corners(mesh.points, mesh.triangles)
+    d1 = (p1 - p0)[:, None, :]
+    d2 = (p2 - p0)[:, None, :]
+    r = x - p0[:, None, :]
+    det = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
+    l1 = (r[..., 0] * d2[..., 1] - r[..., 1] * d2[..., 0]) / det
+    l2 = (d1[..., 0] * r[..., 1] - d1[..., 1] * r[..., 0]) / det
+    return jnp.stack([1 - l1 - l2, l1, l2], axis=-1)
+
+
+def _sup_error_sampled(mesh, f, order):
+    import numpy as np
+
+    i, j = np.meshgrid(np.arange(order + 1), np.arange(order + 1), indexing="ij")
+    keep = i + j <= order
+    lam = np.stack([i[keep], j[keep]], axis=1) / order
+    bary = jnp.asarray(np.column_stack([1 - lam.sum(1), lam]))
+    p = mesh.points[mesh.triangles]
+    x = jnp.einsum("qk,tkd->tqd", bary, p)
+    f_i = jnp.einsum("qk,tk->tq", bary, f(mesh.points)[mesh.triangles])
+    return jnp.max(jnp.abs(f_i - f(x)))
+
+
+def mesh_quality(mesh: Mesh) -> dict[str, float]:
+    """A summary dict: angle extremes (degrees), radius ratios, inverted count."""
+    ang = angles(mesh, degrees=True)
+    rr = radius_ratio(mesh)
+    return {
+        "min_angle_deg": float(jnp.min(ang)),
+        "max_angle_deg": float(jnp.max(ang)),
+        "mean_radius_ratio": float(jnp.mean(rr)),
+        "min_radius_ratio": float(jnp.min(rr)),
+        "n_inverted": int(count_inverted(mesh)),
+    }

@@ -1,0 +1,54 @@
+"""Host-side argument checks shared by the constructors (NumPy, before any jit)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def as_points(points, name: str = "points", *, dtype=None) -> np.ndarray:
+    """Validate a `(N, 2)` coordinate array: numeric, finite, at least three points."""
+    try:
+        arr = np.asarray(points)
+    except Exception as e:  # pragma: no cover - numpy raises many kinds
+        raise ValueError(f"`{name}` could not be converted to an array: {e}") from e
+    if arr.dtype == object or not np.issubdtype(arr.dtype, np.number):
+        raise ValueError(f"`{name}` must be a numeric array, got dtype {arr.dtype}.")
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise ValueError(f"`{name}` must have shape (n_points, 2), got {arr.shape}.")
+    if dtype is None:
+        dtype = arr.dtype if np.issubdtype(arr.dtype, np.floating) else np.float64
+    arr = arr.astype(dtype)
+    bad = ~np.all(np.isfinite(arr), axis=1)
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        raise ValueError(
+            f"`{name}` contains NaN or infinite coordinates at rows {idx[:10].tolist()}"
+            + (" ..." if idx.size > 10 else "")
+            + "."
+        )
+    if arr.shape[0] < 3:
+        raise ValueError(f"`{name}` needs at least 3 points, got {arr.shape[0]}.")
+    return arr
+
+
+def check_not_collinear(points: np.ndarray, name: str = "points") -> None:
+    """Raise if every point lies on one line (relative to the extent of the set)."""
+    centred = points - points.mean(axis=0)
+    scale = np.abs(centred).max()
+    if scale == 0.0:
+        raise ValueError(f"all of `{name}` coincide; a triangulation needs an area.")
+    sv = np.linalg.svd(centred / scale, compute_uv=False)
+    if sv[1] <= 1e-12 * sv[0] * np.sqrt(points.shape[0]):
+        raise ValueError(f"all of `{name}` are collinear; a triangulation needs an area.")
+
+
+def find_duplicates(points: np.ndarray, tol: float = 0.0) -> np.ndarray:
+    """Map each point to the first point it coincides with (within `tol` per coordinate).
+
+    Exact duplicates are found by sorting; a positive `tol` snaps to a grid of that size
+    first, which merges points closer than `tol` (and occasionally a pair up to $2\\,$tol
+    apart that straddles a grid line).
+    """
+    key = points if tol == 0.0 else np.round(points / tol)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    return first[inverse.reshape(-1)]

@@ -1,0 +1,94 @@
+"""Reading and writing meshes through meshio, atomically."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import meshio
+import numpy as np
+
+from ._mesh import Mesh
+
+
+# Formats whose meshio writers keep point data, so the boundary tags survive a round trip.
+_POINT_DATA_SUFFIXES = {".vtu", ".vtk", ".msh", ".xdmf", ".xmf"}
+
+
+def read_mesh(path: str | os.PathLike, *, domain=None) -> Mesh:
+    """Read any triangle mesh meshio understands (`.vtu`, `.msh`, `.obj`, `.off`, ...).
+
+    Points with a third coordinate must be planar (all z equal). Boundary vertices are
+    re-inferred (or tagged against `domain`); vertex tags written by `write_mesh` are
+    restored where the format keeps point data.
+
+    **Raises:** `ValueError` for a missing file, a file without triangles, or a non-planar
+    point set.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"`path` {str(path)!r} does not exist or is not a file.")
+    try:
+        m = meshio.read(path)
+    except Exception as e:
+        raise ValueError(f"meshio could not read `path` {str(path)!r}: {e}") from e
+    tri = [c.data for c in m.cells if c.type == "triangle"]
+    if not tri:
+        kinds = sorted({c.type for c in m.cells})
+        raise ValueError(f"`path` {str(path)!r} holds no triangle cells (found {kinds}).")
+    triangles = np.concatenate(tri)
+    pts = np.asarray(m.points, dtype=np.float64)
+    if pts.shape[1] == 3:
+        if np.ptp(pts[:, 2]) > 1e-12 * max(1.0, float(np.abs(pts).max())):
+            raise ValueError(f"`path` {str(path)!r} is not planar: its z coordinates vary.")
+        pts = pts[:, :2]
+    used = np.unique(triangles)
+    if used.size != pts.shape[0]:
+        # Drop points no triangle uses (meshio readers often keep such orphans).
+        remap = np.full(pts.shape[0], -1, dtype=np.int64)
+        remap[used] = np.arange(used.size)
+        pts = pts[used]
+        triangles = remap[triangles]
+        kind = None
+    else:
+        kind = m.point_data.get("vertex_kind")
+    mesh = Mesh.from_arrays(pts, triangles, domain=domain)
+    if kind is not None and domain is None:
+        kind = np.asarray(kind).astype(np.int64).reshape(-1)
+        fixed = np.flatnonzero(kind == 3)
+        if fixed.size:
+            mesh = Mesh.from_arrays(pts, triangles, fixed=fixed)
+    return mesh
+
+
+def write_mesh(path: str | os.PathLike, mesh: Mesh, *, file_format: str | None = None) -> Path:
+    """Write `mesh` with meshio (format from the suffix, e.g. `.vtu`, `.msh`, `.obj`).
+
+    The file is written to a temporary name in the same folder and renamed into place,
+    so a crash never leaves a half-written file at `path`.
+
+    **Returns:** the path written.
+    """
+    path = Path(path)
+    if not path.parent.exists():
+        raise ValueError(f"the folder of `path` {str(path.parent)!r} does not exist.")
+    pts = np.asarray(mesh.points, dtype=np.float64)
+    pts3 = np.column_stack([pts, np.zeros(pts.shape[0])])
+    point_data = {}
+    if path.suffix.lower() in _POINT_DATA_SUFFIXES:
+        point_data = {"vertex_kind": np.asarray(mesh.vertex_kind, dtype=np.int32)}
+    out = meshio.Mesh(
+        pts3, [("triangle", np.asarray(mesh.triangles, dtype=np.int64))], point_data=point_data
+    )
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        if path.suffix.lower() == ".msh" and file_format is None:
+            file_format = "gmsh22"
+        meshio.write(tmp, out, file_format=file_format)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
