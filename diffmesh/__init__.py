@@ -13,16 +13,16 @@ _jax.config.update("jax_enable_x64", True)
 from . import io as io
 from ._delaunay import delaunay as delaunay, lower_hull_triangles as lower_hull_triangles
 from ._domain import (
+    Polygon as Polygon,
     disk as disk,
     l_shape as l_shape,
-    Polygon as Polygon,
     rectangle as rectangle,
     square_with_hole as square_with_hole,
     unit_square as unit_square,
 )
 from ._flip import (
-    count_illegal as count_illegal,
     DEFAULT_RTOL as DEFAULT_RTOL,
+    count_illegal as count_illegal,
     flip_pass as flip_pass,
     flip_to_delaunay as flip_to_delaunay,
     flip_to_delaunay_reference as flip_to_delaunay_reference,
@@ -43,7 +43,7 @@ from ._geometry import (
 )
 from ._hull import convex_hull as convex_hull
 from ._initial import boundary_points as boundary_points, initial_mesh as initial_mesh
-from ._mesh import check_mesh as check_mesh, Mesh as Mesh, VertexKind as VertexKind
+from ._mesh import Mesh as Mesh, VertexKind as VertexKind, check_mesh as check_mesh
 from ._metrics import (
     angles as angles,
     circumradii as circumradii,

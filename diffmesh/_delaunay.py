@@ -8,8 +8,8 @@ instead gives $DT_u$ (Theorem 2.6), by $x^T H x$ gives $DT_H$ (Theorem 2.4).
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 import scipy.spatial
-from jaxtyping import ArrayLike, Float
 
 from ._functions import QuadraticForm, SquaredNorm, as_convex_function
 from ._mesh import Mesh
@@ -45,7 +45,7 @@ def lower_hull_triangles(points: np.ndarray, heights: np.ndarray) -> np.ndarray:
 
 
 def delaunay(
-    points: Float[ArrayLike, "n_points 2"],
+    points: npt.ArrayLike,
     lift=None,
     *,
     merge_duplicates: bool = False,

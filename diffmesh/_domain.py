@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import equinox as eqx
 import numpy as np
-from jaxtyping import ArrayLike, Float
+import numpy.typing as npt
 
 from ._validate import as_points
 
@@ -77,8 +77,8 @@ class Polygon(eqx.Module):
 
     def __init__(
         self,
-        vertices: Float[ArrayLike, "n_vertices 2"],
-        holes: Sequence[Float[ArrayLike, "n_hole 2"]] = (),
+        vertices: npt.ArrayLike,
+        holes: Sequence[npt.ArrayLike] = (),
     ):
         outer = as_points(vertices, "vertices", dtype=np.float64)
         loops = [outer] + [
@@ -98,9 +98,7 @@ class Polygon(eqx.Module):
             i, j = hit
             li, lj = names[loop_id[i]], names[loop_id[j]]
             if li == lj:
-                raise ValueError(
-                    f"`{li}` self-intersects: edges {pos[i]} and {pos[j]} cross."
-                )
+                raise ValueError(f"`{li}` self-intersects: edges {pos[i]} and {pos[j]} cross.")
             raise ValueError(f"`{li}` edge {pos[i]} crosses `{lj}` edge {pos[j]}.")
         if _signed_area(outer) < 0:
             outer = outer[::-1].copy()
@@ -144,7 +142,7 @@ class Polygon(eqx.Module):
         cross = e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
         return bool((cross >= -1e-12 * self.diameter**2).all())
 
-    def contains(self, points: Float[ArrayLike, "n 2"], margin: float = 0.0) -> np.ndarray:
+    def contains(self, points: npt.ArrayLike, margin: float = 0.0) -> np.ndarray:
         """Boolean mask of points strictly inside $\\Omega$ and farther than `margin` from
         its boundary."""
         x = np.asarray(points, dtype=np.float64).reshape(-1, 2)

@@ -29,7 +29,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Int
+from jaxtyping import Array, ArrayLike, Int
 
 from ._functions import AbstractConvexFunction, as_convex_function
 from ._geometry import lifted_orient, orient2d
@@ -61,7 +61,9 @@ def is_illegal(a, b, c, d, lift: AbstractConvexFunction, rtol):
     triangles after the flip, $(a, b, d)$ and $(a, d, c)$, strictly counter-clockwise.
     Works on NumPy and JAX arrays of shape `(..., 2)` alike.
     """
-    det, perm = lifted_orient(a, b, c, d, lift.bregman(a, d), lift.bregman(b, d), lift.bregman(c, d))
+    det, perm = lifted_orient(
+        a, b, c, d, lift.bregman(a, d), lift.bregman(b, d), lift.bregman(c, d)
+    )
     o1, p1 = orient2d(a, b, d)
     o2, p2 = orient2d(a, d, c)
     return (det > rtol * perm) & (o1 > rtol * p1) & (o2 > rtol * p2)
@@ -181,7 +183,11 @@ def _count_illegal(mesh, lift, rtol):
 
 
 def flip_pass(
-    mesh: Mesh, lift=None, *, rtol: float = DEFAULT_RTOL, pass_index: int = 0
+    mesh: Mesh,
+    lift=None,
+    *,
+    rtol: float = DEFAULT_RTOL,
+    pass_index: int | Int[ArrayLike, ""] = 0,
 ) -> tuple[Mesh, Int[Array, ""]]:
     """One parallel Lawson pass: flip a conflict-free batch of illegal edges.
 

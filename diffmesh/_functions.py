@@ -19,6 +19,7 @@ from collections.abc import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy.typing as npt
 from jaxtyping import Array, ArrayLike, Float
 
 
@@ -66,7 +67,7 @@ class QuadraticForm(AbstractConvexFunction):
 
     H: Float[Array, "2 2"]
 
-    def __init__(self, H: Float[ArrayLike, "2 2"]):
+    def __init__(self, H: npt.ArrayLike):
         H = jnp.asarray(H, dtype=float)
         if H.shape != (2, 2):
             raise ValueError(f"`H` must have shape (2, 2), got {H.shape}.")

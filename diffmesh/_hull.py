@@ -11,8 +11,8 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+import numpy.typing as npt
 import scipy.spatial
-from jaxtyping import ArrayLike, Float
 
 from ._validate import as_points, check_not_collinear, find_duplicates
 
@@ -42,7 +42,7 @@ def _prepare(points):
     return pts
 
 
-def convex_hull(points: Float[ArrayLike, "n_points 2"], method: str = "qhull") -> np.ndarray:
+def convex_hull(points: npt.ArrayLike, method: str = "qhull") -> np.ndarray:
     """Indices of the convex-hull vertices of `points`, counter-clockwise.
 
     **Arguments:**

@@ -141,7 +141,7 @@ def initial_mesh(
             ratio = pts.shape[0] / n
             if abs(ratio - 1) < 0.05:
                 break
-            max_area *= ratio ** 1.1
+            max_area *= ratio**1.1
         return Mesh.from_arrays(pts, tri, domain=domain)
     bp, bs = boundary_points(domain, h)
     m = n - bp.shape[0]

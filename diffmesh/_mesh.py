@@ -23,6 +23,7 @@ import enum
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+import numpy.typing as npt
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._validate import as_points
@@ -85,9 +86,7 @@ class Mesh(eqx.Module):
         """The same connectivity and tags with new vertex positions."""
         points = jnp.asarray(points, dtype=self.points.dtype)
         if points.shape != self.points.shape:
-            raise ValueError(
-                f"`points` must have shape {self.points.shape}, got {points.shape}."
-            )
+            raise ValueError(f"`points` must have shape {self.points.shape}, got {points.shape}.")
         return eqx.tree_at(lambda m: m.points, self, points)
 
     def edges(self) -> np.ndarray:
@@ -111,12 +110,12 @@ class Mesh(eqx.Module):
     @classmethod
     def from_arrays(
         cls,
-        points: Float[ArrayLike, "n_points 2"],
-        triangles: Int[ArrayLike, "n_triangles 3"],
+        points: npt.ArrayLike,
+        triangles: npt.ArrayLike,
         *,
         domain=None,
-        constrained_edges: Int[ArrayLike, "n_constrained 2"] | None = None,
-        fixed: Int[ArrayLike, " n_fixed"] | None = None,
+        constrained_edges: npt.ArrayLike | None = None,
+        fixed: npt.ArrayLike | None = None,
         collinear_tol: float = 1e-8,
         dtype=None,
     ) -> Mesh:
@@ -225,8 +224,7 @@ def _as_triangles(triangles, n: int) -> np.ndarray:
     if bad.any():
         t = int(np.flatnonzero(bad.any(axis=1))[0])
         raise ValueError(
-            f"`triangles` row {t} = {tri[t].tolist()} has a vertex index out of range "
-            f"[0, {n})."
+            f"`triangles` row {t} = {tri[t].tolist()} has a vertex index out of range [0, {n})."
         )
     rep = (tri[:, 0] == tri[:, 1]) | (tri[:, 1] == tri[:, 2]) | (tri[:, 0] == tri[:, 2])
     if rep.any():
@@ -242,8 +240,7 @@ def _as_triangles(triangles, n: int) -> np.ndarray:
     if not used.all():
         idx = np.flatnonzero(~used)
         raise ValueError(
-            f"`points` rows {idx[:10].tolist()} are not vertices of any triangle in "
-            "`triangles`."
+            f"`points` rows {idx[:10].tolist()} are not vertices of any triangle in `triangles`."
         )
     return tri
 
@@ -253,9 +250,7 @@ def _orient_ccw(pts: np.ndarray, tri: np.ndarray) -> np.ndarray:
     e1 = p1 - p0
     e2 = p2 - p0
     cross = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-    longest = np.max(
-        np.stack([(e1**2).sum(1), (e2**2).sum(1), ((p2 - p1) ** 2).sum(1)]), axis=0
-    )
+    longest = np.max(np.stack([(e1**2).sum(1), (e2**2).sum(1), ((p2 - p1) ** 2).sum(1)]), axis=0)
     degenerate = np.abs(cross) <= 1e-13 * longest
     if degenerate.any():
         idx = np.flatnonzero(degenerate)

@@ -25,8 +25,11 @@ def edge_lengths(mesh: Mesh) -> Float[Array, "n_triangles 3"]:
     """Length of the edge opposite each corner, $\\ell_{tk} = |p_{k+1} - p_{k+2}|$."""
     p0, p1, p2 = triangle_corners(mesh.points, mesh.triangles)
     return jnp.stack(
-        [jnp.linalg.norm(p2 - p1, axis=-1), jnp.linalg.norm(p0 - p2, axis=-1),
-         jnp.linalg.norm(p1 - p0, axis=-1)],
+        [
+            jnp.linalg.norm(p2 - p1, axis=-1),
+            jnp.linalg.norm(p0 - p2, axis=-1),
+            jnp.linalg.norm(p1 - p0, axis=-1),
+        ],
         axis=-1,
     )
 
@@ -131,9 +134,7 @@ def weighted_edge_sum(mesh: Mesh) -> Float[Array, ""]:
     return jnp.sum(jnp.abs(triangle_areas(mesh)) * jnp.sum(ell * ell, axis=-1))
 
 
-def interpolation_error(
-    mesh: Mesh, f, p: float = 1, *, degree: int = 6
-) -> Float[Array, ""]:
+def interpolation_error(mesh: Mesh, f, p: float | int = 1, *, degree: int = 6) -> Float[Array, ""]:
     """$Q(\\mathcal{T}, f, p) = \\|f - f_{I,\\mathcal{T}}\\|_{L^p}$ for $p = 1, 2, \\infty$.
 
     ``002_37b963742fc69a97.txt`` Definition 2.2. The $L^1$ and $L^2$ norms use

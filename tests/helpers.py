@@ -30,9 +30,10 @@ def flippable_edges(points, tris):
             s = owner[(c, b)]
             a = next(v for v in tris[t] if v not in (b, c))
             d = next(v for v in tris[s] if v not in (b, c))
-            if _orient(points[a], points[b], points[d]) > 0 and _orient(
-                points[a], points[d], points[c]
-            ) > 0:
+            if (
+                _orient(points[a], points[b], points[d]) > 0
+                and _orient(points[a], points[d], points[c]) > 0
+            ):
                 out.append((t, s, a, b, c, d))
     return out
 
@@ -92,8 +93,12 @@ def empty_circle_violations(points, triangles, rtol=1e-9) -> int:
     for s in range(0, pts.shape[0], 256):
         d = pts[None, s : s + 256, :]
         det, perm = dm.lifted_orient(
-            a[:, None], b[:, None], c[:, None], d,
-            ((a[:, None] - d) ** 2).sum(-1), ((b[:, None] - d) ** 2).sum(-1),
+            a[:, None],
+            b[:, None],
+            c[:, None],
+            d,
+            ((a[:, None] - d) ** 2).sum(-1),
+            ((b[:, None] - d) ** 2).sum(-1),
             ((c[:, None] - d) ** 2).sum(-1),
         )
         count += int(np.sum(np.asarray(det) > rtol * np.asarray(perm)))

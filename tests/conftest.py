@@ -1,0 +1,16 @@
+"""Strict test configuration: x64, strict dtype and rank promotion, runtime shape checks.
+
+Warnings are errors (pyproject.toml). The jaxtyping import hook checks the shape
+annotations of every public function at call time with beartype.
+"""
+
+import jax
+from jaxtyping import install_import_hook
+
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")
+jax.config.update("jax_numpy_dtype_promotion", "strict")
+
+with install_import_hook("diffmesh", "beartype.beartype"):
+    import diffmesh  # noqa: F401
