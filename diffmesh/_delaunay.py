@@ -25,12 +25,18 @@ def lower_hull_triangles(points: np.ndarray, heights: np.ndarray) -> np.ndarray:
 
     **Returns:** `(n_triangles, 3)` int64 vertex indices, counter-clockwise.
     """
-    lifted = np.column_stack([points, heights])
+    n = points.shape[0]
+    # One extra point high above the centroid (Qhull's "Qz" idea): the hull is then
+    # full-dimensional even when every lifted point is coplanar (cocircular input), and
+    # the lower hull is unchanged because the extra point lies above it.
+    span = float(np.ptp(heights)) + float(np.max(np.ptp(points, axis=0))) ** 2 + 1.0
+    top = np.r_[points.mean(axis=0), heights.max() + span]
+    lifted = np.vstack([np.column_stack([points, heights]), top])
     try:
-        hull = scipy.spatial.ConvexHull(lifted, qhull_options="Qt Qbb")
+        hull = scipy.spatial.ConvexHull(lifted, qhull_options="Qt")
     except scipy.spatial.QhullError as e:
         raise ValueError(f"Qhull could not build the lifted hull of `points`: {e}") from e
-    lower = hull.equations[:, 2] < -1e-12
+    lower = (hull.equations[:, 2] < -1e-12) & (hull.simplices < n).all(axis=1)
     tri = hull.simplices[lower].astype(np.int64)
     p = points[tri]
     e1 = p[:, 1] - p[:, 0]

@@ -88,8 +88,6 @@ class Polygon(eqx.Module):
         for name, v in zip(names, loops, strict=True):
             if (np.linalg.norm(v - np.roll(v, -1, axis=0), axis=1) == 0).any():
                 raise ValueError(f"`{name}` repeats a vertex consecutively.")
-            if abs(_signed_area(v)) <= 1e-14 * np.max(np.ptp(v, axis=0)) ** 2:
-                raise ValueError(f"`{name}` encloses no area.")
         segs = np.concatenate([_loop_segments(v) for v in loops])
         loop_id = np.concatenate([np.full(len(v), i) for i, v in enumerate(loops)])
         pos = np.concatenate([np.arange(len(v)) for v in loops])
@@ -100,6 +98,9 @@ class Polygon(eqx.Module):
             if li == lj:
                 raise ValueError(f"`{li}` self-intersects: edges {pos[i]} and {pos[j]} cross.")
             raise ValueError(f"`{li}` edge {pos[i]} crosses `{lj}` edge {pos[j]}.")
+        for name, v in zip(names, loops, strict=True):
+            if abs(_signed_area(v)) <= 1e-14 * np.max(np.ptp(v, axis=0)) ** 2:
+                raise ValueError(f"`{name}` encloses no area.")
         if _signed_area(outer) < 0:
             outer = outer[::-1].copy()
         fixed_holes = []
