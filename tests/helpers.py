@@ -18,6 +18,11 @@ def _orient(a, b, c):
     return (a[0] - c[0]) * (b[1] - c[1]) - (a[1] - c[1]) * (b[0] - c[0])
 
 
+def _convex_enough(a, b, c, rtol=1e-11):
+    det, perm = dm.orient2d(np.asarray(a), np.asarray(b), np.asarray(c))
+    return det > rtol * perm
+
+
 def flippable_edges(points, tris):
     """Interior edges (b, c) whose quadrilateral is strictly convex, with their triangles."""
     owner = {}
@@ -30,9 +35,9 @@ def flippable_edges(points, tris):
             s = owner[(c, b)]
             a = next(v for v in tris[t] if v not in (b, c))
             d = next(v for v in tris[s] if v not in (b, c))
-            if (
-                _orient(points[a], points[b], points[d]) > 0
-                and _orient(points[a], points[d], points[c]) > 0
+            # strictly convex with a margin, so no flip makes a (nearly) degenerate triangle
+            if _convex_enough(points[a], points[b], points[d]) and _convex_enough(
+                points[a], points[d], points[c]
             ):
                 out.append((t, s, a, b, c, d))
     return out

@@ -100,12 +100,22 @@ def test_check_mesh_detects_corruption():
     assert any("CCW" in p for p in dm.check_mesh(bad))
     con = np.asarray(mesh.constrained).copy()
     con[np.asarray(mesh.neighbors) < 0] = False
-    assert any("boundary" in p for p in dm.check_mesh(dm.Mesh(**{**vars_of(mesh), "constrained": jnp.asarray(con)})))
+    assert any(
+        "boundary" in p
+        for p in dm.check_mesh(dm.Mesh(**{**vars_of(mesh), "constrained": jnp.asarray(con)}))
+    )
 
 
 def vars_of(mesh):
-    names = ["points", "triangles", "neighbors", "constrained", "vertex_kind",
-             "vertex_segment", "segments"]
+    names = [
+        "points",
+        "triangles",
+        "neighbors",
+        "constrained",
+        "vertex_kind",
+        "vertex_segment",
+        "segments",
+    ]
     return {k: getattr(mesh, k) for k in names}
 
 

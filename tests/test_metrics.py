@@ -1,0 +1,146 @@
+"""Metrics and quadrature on hand-computed cases."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffmesh as dm
+
+
+def one(points):
+    return dm.Mesh.from_arrays(np.asarray(points, dtype=float), [[0, 1, 2]])
+
+
+EQUI = one([[0, 0], [1, 0], [0.5, np.sqrt(3) / 2]])
+RIGHT = one([[0, 0], [2, 0], [0, 1]])
+OBTUSE = one([[0, 0], [4, 0], [2, 0.5]])
+
+
+def test_angles_and_ratios():
+    assert np.allclose(np.asarray(dm.angles(EQUI, degrees=True)), 60.0)
+    ang = np.sort(np.asarray(dm.angles(RIGHT, degrees=True))[0])
+    assert np.allclose(ang, [np.degrees(np.arctan(0.5)), np.degrees(np.arctan(2.0)), 90.0])
+    assert float(dm.radius_ratio(EQUI)[0]) == pytest.approx(1.0)
+    assert float(dm.radius_ratio(OBTUSE)[0]) < 0.5
+    assert float(dm.min_angle(RIGHT)) == pytest.approx(np.arctan(0.5))
+    assert float(dm.max_angle(OBTUSE, degrees=True)) > 90
+
+
+def test_areas_lengths_circumradius():
+    assert float(dm.triangle_areas(RIGHT)[0]) == pytest.approx(1.0)
+    assert np.allclose(np.sort(np.asarray(dm.edge_lengths(RIGHT))[0]), [1, 2, np.sqrt(5)])
+    assert float(dm.circumradii(RIGHT)[0]) == pytest.approx(np.sqrt(5) / 2)
+    assert float(dm.circumradii(EQUI)[0]) == pytest.approx(1 / np.sqrt(3))
+
+
+def test_min_containment_radius():
+    # self-centered: the circumradius; obtuse: half the longest edge (seed 001, Fig. 1)
+    assert float(dm.min_containment_radius(EQUI)[0]) == pytest.approx(1 / np.sqrt(3))
+    assert float(dm.min_containment_radius(OBTUSE)[0]) == pytest.approx(2.0)
+    assert float(dm.circumradii(OBTUSE)[0]) > 2.0
+    assert bool(dm.is_self_centered(EQUI)[0]) and not bool(dm.is_self_centered(OBTUSE)[0])
+
+
+def test_power_function():
+    # F(X) = R^2 - |X - Xc|^2: zero at the vertices, R^2 at the circumcenter (seed 001 Lemma 1)
+    pts = np.asarray(RIGHT.points)
+    f_vertices = dm.power_function(RIGHT, pts[None])
+    assert np.allclose(np.asarray(f_vertices), 0, atol=1e-14)
+    xc = np.asarray(dm.circumcenters(RIGHT.points, RIGHT.triangles))
+    assert float(dm.power_function(RIGHT, xc)[0]) == pytest.approx(5 / 4)
+    # Lemma 2: the interpolant of |x|^2 minus |x|^2 equals F
+    x = np.array([[[0.3, 0.2], [1.0, 0.4]]])
+    lam = _bary(pts, x[0])
+    interp = lam @ (pts**2).sum(1)
+    assert np.allclose(np.asarray(dm.power_function(RIGHT, x))[0], interp - (x[0] ** 2).sum(1))
+
+
+def _bary(p, x):
+    A = np.array([[p[0, 0], p[1, 0], p[2, 0]], [p[0, 1], p[1, 1], p[2, 1]], [1, 1, 1]])
+    return np.linalg.solve(A, np.vstack([x.T, np.ones(len(x))])).T
+
+
+def test_count_inverted():
+    mesh = dm.delaunay(np.random.default_rng(0).random((30, 2)))
+    assert int(dm.count_inverted(mesh)) == 0
+    p = np.asarray(mesh.points).copy()
+    t = np.asarray(mesh.triangles)[0]
+    p[t[0]] = p[t[1]] + 2.0 * (p[t[2]] - p[t[1]])  # pushes vertex 0 across the opposite side
+    assert int(dm.count_inverted(mesh.with_points(p))) >= 1
+    deg = p.copy()
+    deg[t[0]] = 0.5 * (p[t[1]] + p[t[2]])
+    assert int(dm.count_inverted(mesh.with_points(deg))) >= 1
+
+
+@pytest.mark.parametrize("degree", range(0, 13))
+def test_quadrature_exact_on_monomials(degree):
+    from math import factorial
+
+    bary, w = dm.triangle_quadrature(degree)
+    assert float(jnp.sum(w)) == pytest.approx(1.0)
+    assert bool(jnp.all(w > 0)) and bool(jnp.all(bary >= 0))
+    x, y = np.asarray(bary[:, 1]), np.asarray(bary[:, 2])
+    for i in range(degree + 1):
+        for j in range(degree + 1 - i):
+            exact = factorial(i) * factorial(j) / factorial(i + j + 2)  # on the unit simplex
+            approx = 0.5 * float(np.sum(np.asarray(w) * x**i * y**j))
+            assert approx == pytest.approx(exact, rel=1e-12, abs=1e-15)
+
+
+def test_quadrature_is_not_exact_beyond_its_degree():
+    bary, w = dm.triangle_quadrature(2)
+    x = np.asarray(bary[:, 1])
+    assert 0.5 * float(np.sum(np.asarray(w) * x**8)) != pytest.approx(1 / 90, rel=1e-6)
+
+
+def test_interpolation_error_closed_form_for_paraboloid():
+    # Q(T, |x|^2, 1) = sum |tau|/12 sum_edges l^2  (Rajan Lemma 5 with d = 2)
+    mesh = dm.delaunay(np.random.default_rng(1).random((60, 2)))
+    ell = np.asarray(dm.edge_lengths(mesh))
+    closed = float(np.sum(np.asarray(dm.triangle_areas(mesh)) / 12 * (ell**2).sum(1)))
+    assert float(dm.interpolation_error(mesh, dm.SquaredNorm(), 1)) == pytest.approx(closed)
+    assert float(dm.weighted_edge_sum(mesh)) == pytest.approx(12 * closed)
+
+
+def test_interpolation_error_sup_norm_exact_vs_sampled():
+    mesh = dm.delaunay(np.random.default_rng(2).random((40, 2)))
+    exact = float(dm.interpolation_error(mesh, dm.SquaredNorm(), np.inf))
+    sampled = float(dm.interpolation_error(mesh, lambda x: jnp.sum(x * x, -1), np.inf, degree=40))
+    assert sampled <= exact * (1 + 1e-12)
+    assert sampled == pytest.approx(exact, rel=2e-3)
+    H = dm.QuadraticForm([[2.0, 0.5], [0.5, 1.0]])
+    exact_h = float(dm.interpolation_error(mesh, H, np.inf))
+    sampled_h = float(dm.interpolation_error(mesh, lambda x: H(x), np.inf, degree=40))
+    assert sampled_h <= exact_h * (1 + 1e-12) and sampled_h == pytest.approx(exact_h, rel=2e-3)
+
+
+def test_interpolation_error_l2_converges_with_degree():
+    mesh = dm.delaunay(np.random.default_rng(3).uniform(-5, 5, (50, 2)))
+    f = dm.ExpSquaredNorm()
+    vals = [float(dm.interpolation_error(mesh, f, 2, degree=d)) for d in (2, 6, 12, 20)]
+    errs = [abs(v - vals[-1]) for v in vals[:-1]]
+    assert errs[0] > errs[1] > errs[2]
+    with pytest.raises(ValueError, match="`p`"):
+        dm.interpolation_error(mesh, f, 3)
+
+
+def test_metrics_are_jittable():
+    mesh = dm.delaunay(np.random.default_rng(4).random((30, 2)))
+
+    @jax.jit
+    def summary(m):
+        return (
+            dm.min_angle(m),
+            dm.max_angle(m),
+            jnp.mean(dm.radius_ratio(m)),
+            dm.count_inverted(m),
+            dm.max_min_containment_radius(m),
+            dm.weighted_edge_sum(m),
+            dm.interpolation_error(m, dm.SquaredNorm(), 2),
+        )
+
+    out = summary(mesh)
+    assert float(out[0]) == pytest.approx(float(dm.min_angle(mesh)))
+    q = dm.mesh_quality(mesh)
+    assert q["n_inverted"] == 0 and 0 < q["min_angle_deg"] < 60 < q["max_angle_deg"]
