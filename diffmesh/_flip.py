@@ -83,7 +83,12 @@ def _edge_view(tri, nbr):
     return t, s, j, a, b, c, d
 
 
-def _flip_pass(mesh: Mesh, lift: AbstractConvexFunction, rtol, pass_index):
+def default_capacity(n_triangles: int) -> int:
+    """Default number of candidate edges one pass may flip: $\\max(1024, T/8)$, at most $3T$."""
+    return int(min(3 * n_triangles, max(1024, n_triangles // 8)))
+
+
+def _flip_pass(mesh: Mesh, lift: AbstractConvexFunction, rtol, pass_index, capacity: int):
     tri = mesh.triangles
     nbr = mesh.neighbors
     con = mesh.constrained
@@ -94,64 +99,94 @@ def _flip_pass(mesh: Mesh, lift: AbstractConvexFunction, rtol, pass_index):
     illegal = is_illegal(pts[a], pts[b], pts[c], pts[d], lift, rtol)
     cand = (owner & illegal).reshape(-1)
 
-    # Conflict-free batch: lexicographic (hash, edge id) vote of each triangle.
-    eid = jnp.arange(3 * T, dtype=jnp.int32)
+    # Compact the candidates into a fixed-capacity buffer, so that the flip itself costs
+    # O(capacity) instead of O(T). Candidates beyond the capacity wait for a later pass.
+    # The k-th candidate is where the running count first reaches k: a cumulative sum
+    # and K binary searches, much cheaper on CPU than `jnp.nonzero(size=K)`'s scatter.
+    K = capacity
+    count = jnp.cumsum(cand.astype(jnp.int32))
+    rank = jnp.arange(1, K + 1, dtype=jnp.int32)
+    e = jnp.searchsorted(count, rank, side="left", method="scan").astype(jnp.int32)
+    valid = rank <= count[-1]
+    e = jnp.where(valid, e, 0)
+    te = e // 3
+    ke = e % 3
+    se = jnp.maximum(s.reshape(-1)[e], 0)
+    je = j.reshape(-1)[e]
+    ae, be, ce, de = (x.reshape(-1)[e] for x in (a, b, c, d))
+
+    # Conflict-free batch: each triangle votes for its candidate of smallest
+    # (hash, edge id); a candidate wins when both of its triangles vote for it.
     salt = jnp.asarray(pass_index, dtype=jnp.uint32) * jnp.uint32(0x9E3779B9)
-    h = _hash32(eid.astype(jnp.uint32) ^ salt)
     big_h = jnp.uint32(0xFFFFFFFF)
-    h = jnp.where(cand, h, big_h)
-    tf = t.reshape(-1)
-    sf = jnp.where(cand, s.reshape(-1), T)  # T is out of range: dropped by the scatters
-    tf_c = jnp.where(cand, tf, T)
-    best_h = jnp.full(T, big_h).at[tf_c].min(h, mode="drop").at[sf].min(h, mode="drop")
+    h = jnp.where(valid, _hash32(e.astype(jnp.uint32) ^ salt), big_h)
+    tv = jnp.where(valid, te, T)  # index T is out of range: dropped by the scatters
+    sv = jnp.where(valid, se, T)
+    best_h = jnp.full(T, big_h).at[tv].min(h, mode="drop").at[sv].min(h, mode="drop")
+    ok_t = valid & (best_h[te] == h)
+    ok_s = valid & (best_h[se] == h)
     big_i = jnp.int32(3 * T)
-    wins_h = cand & (best_h[jnp.minimum(tf, T - 1)] == h) & (best_h[jnp.minimum(sf, T - 1)] == h)
-    id_t = jnp.where(cand & (best_h[jnp.minimum(tf, T - 1)] == h), eid, big_i)
-    id_s = jnp.where(cand & (best_h[jnp.minimum(sf, T - 1)] == h), eid, big_i)
-    best_i = jnp.full(T, big_i).at[tf_c].min(id_t, mode="drop").at[sf].min(id_s, mode="drop")
-    sel = wins_h & (best_i[jnp.minimum(tf, T - 1)] == eid) & (best_i[jnp.minimum(sf, T - 1)] == eid)
+    best_i = (
+        jnp.full(T, big_i)
+        .at[tv]
+        .min(jnp.where(ok_t, e, big_i), mode="drop")
+        .at[sv]
+        .min(jnp.where(ok_s, e, big_i), mode="drop")
+    )
+    sel = ok_t & ok_s & (best_i[te] == e) & (best_i[se] == e)
     n_sel = jnp.sum(sel, dtype=jnp.int32)
 
     # New rows. t: (a, b, c), s: (d, c, b) rotated by j. After the flip
     # t' = (a, b, d), s' = (d, c, a); outer neighbours move with their edges.
-    k = jnp.tile(jnp.arange(3, dtype=jnp.int32), T)
-    sflat = jnp.maximum(s.reshape(-1), 0)
-    jflat = j.reshape(-1)
-    af, bf, cf, df = a.reshape(-1), b.reshape(-1), c.reshape(-1), d.reshape(-1)
-    n_ab = nbr[tf, _PREV[k]]
-    n_ca = nbr[tf, _NEXT[k]]
-    n_bd = nbr[sflat, _NEXT[jflat]]
-    n_dc = nbr[sflat, _PREV[jflat]]
-    c_ab = con[tf, _PREV[k]]
-    c_ca = con[tf, _NEXT[k]]
-    c_bd = con[sflat, _NEXT[jflat]]
-    c_dc = con[sflat, _PREV[jflat]]
-    new_t = jnp.stack([af, bf, df], axis=-1)
-    new_s = jnp.stack([df, cf, af], axis=-1)
-    nb_t = jnp.stack([n_bd, sflat, n_ab], axis=-1)
-    nb_s = jnp.stack([n_ca, tf, n_dc], axis=-1)
+    n_ab = nbr[te, _PREV[ke]]
+    n_ca = nbr[te, _NEXT[ke]]
+    n_bd = nbr[se, _NEXT[je]]
+    n_dc = nbr[se, _PREV[je]]
+    c_ab = con[te, _PREV[ke]]
+    c_ca = con[te, _NEXT[ke]]
+    c_bd = con[se, _NEXT[je]]
+    c_dc = con[se, _PREV[je]]
     false = jnp.zeros_like(c_ab)
-    cn_t = jnp.stack([c_bd, false, c_ab], axis=-1)
-    cn_s = jnp.stack([c_ca, false, c_dc], axis=-1)
-    it = jnp.where(sel, tf, T)
-    is_ = jnp.where(sel, sflat, T)
-    tri = tri.at[it].set(new_t, mode="drop").at[is_].set(new_s, mode="drop")
-    nbr = nbr.at[it].set(nb_t, mode="drop").at[is_].set(nb_s, mode="drop")
-    con = con.at[it].set(cn_t, mode="drop").at[is_].set(cn_s, mode="drop")
+    it = jnp.where(sel, te, T)
+    is_ = jnp.where(sel, se, T)
+    tri = (
+        tri.at[it]
+        .set(jnp.stack([ae, be, de], axis=-1), mode="drop")
+        .at[is_]
+        .set(jnp.stack([de, ce, ae], axis=-1), mode="drop")
+    )
+    nbr = (
+        nbr.at[it]
+        .set(jnp.stack([n_bd, se, n_ab], axis=-1), mode="drop")
+        .at[is_]
+        .set(jnp.stack([n_ca, te, n_dc], axis=-1), mode="drop")
+    )
+    con = (
+        con.at[it]
+        .set(jnp.stack([c_bd, false, c_ab], axis=-1), mode="drop")
+        .at[is_]
+        .set(jnp.stack([c_ca, false, c_dc], axis=-1), mode="drop")
+    )
 
-    # Repair: a reference to a flipped triangle x stays if x still holds the shared edge,
-    # otherwise the edge moved to x's partner. This also fixes the rows written above,
-    # which were filled with pre-flip ids.
-    partner = jnp.full(T, -1, dtype=jnp.int32).at[it].set(sflat, mode="drop")
-    partner = partner.at[is_].set(tf, mode="drop")
-    x = nbr
+    # Repair adjacency on the rows a flip can touch (the two flipped triangles and their
+    # four outer neighbours): a reference to a flipped triangle x stays if x still holds
+    # the shared edge, otherwise the edge moved to x's partner. Rows listed twice get the
+    # same value, and the rewritten rows (filled with pre-flip ids above) are fixed too.
+    partner = jnp.full(T, -1, dtype=jnp.int32).at[it].set(se, mode="drop")
+    partner = partner.at[is_].set(te, mode="drop")
+    rows = jnp.concatenate([te, se, n_ab, n_ca, n_bd, n_dc])
+    keep = jnp.tile(sel, 6) & (rows >= 0)
+    rows_safe = jnp.where(keep, rows, 0)
+    x = nbr[rows_safe]  # (6K, 3)
     xs = jnp.maximum(x, 0)
     moved = (x >= 0) & (partner[xs] >= 0)
-    e0 = tri[:, _NEXT][:, :, None]
-    e1 = tri[:, _PREV][:, :, None]
-    rows = tri[xs]
-    holds = jnp.any(rows == e0, axis=-1) & jnp.any(rows == e1, axis=-1)
-    nbr = jnp.where(moved & ~holds, partner[xs], x)
+    row_tri = tri[rows_safe]
+    e0 = row_tri[:, _NEXT][:, :, None]
+    e1 = row_tri[:, _PREV][:, :, None]
+    other = tri[xs]  # (6K, 3, 3)
+    holds = jnp.any(other == e0, axis=-1) & jnp.any(other == e1, axis=-1)
+    fixed = jnp.where(moved & ~holds, partner[xs], x)
+    nbr = nbr.at[jnp.where(keep, rows, T)].set(fixed, mode="drop")
     new = Mesh(
         points=mesh.points,
         triangles=tri,
@@ -188,6 +223,7 @@ def flip_pass(
     *,
     rtol: float = DEFAULT_RTOL,
     pass_index: int | Int[ArrayLike, ""] = 0,
+    capacity: int | None = None,
 ) -> tuple[Mesh, Int[Array, ""]]:
     """One parallel Lawson pass: flip a conflict-free batch of illegal edges.
 
@@ -198,17 +234,30 @@ def flip_pass(
       `AbstractConvexFunction` or a convex callable ($DT_u$).
     - `rtol`: relative tolerance of the predicates; ties are never flipped.
     - `pass_index`: salt of the batch priorities (use a new value per pass).
+    - `capacity`: most candidate edges considered in one pass (static; default
+      `default_capacity(T)`); the rest wait for the next pass.
 
     **Returns:** `(mesh, n_flipped)`, the same shapes as the input.
     """
     lift = as_convex_function(lift)
     dtype = mesh.points.dtype
-    return _jit_flip_pass(mesh, lift, jnp.asarray(rtol, dtype=dtype), jnp.asarray(pass_index))
+    capacity = _check_capacity(capacity, mesh.n_triangles)
+    return _jit_flip_pass(
+        mesh, lift, jnp.asarray(rtol, dtype=dtype), jnp.asarray(pass_index), capacity
+    )
+
+
+def _check_capacity(capacity, n_triangles):
+    if capacity is None:
+        return default_capacity(n_triangles)
+    if not isinstance(capacity, int) or capacity < 1:
+        raise ValueError(f"`capacity` must be a positive integer, got {capacity!r}.")
+    return min(capacity, 3 * n_triangles)
 
 
 @eqx.filter_jit
-def _jit_flip_pass(mesh, lift, rtol, pass_index):
-    return _flip_pass(mesh, lift, rtol, pass_index)
+def _jit_flip_pass(mesh, lift, rtol, pass_index, capacity):
+    return _flip_pass(mesh, lift, rtol, pass_index, capacity)
 
 
 def flip_to_delaunay(
@@ -217,6 +266,7 @@ def flip_to_delaunay(
     *,
     rtol: float = DEFAULT_RTOL,
     max_passes: int | None = None,
+    capacity: int | None = None,
 ) -> tuple[Mesh, Int[Array, ""]]:
     """Flip until every unconstrained edge is locally Delaunay (jit-compiled Lawson flips).
 
@@ -234,6 +284,7 @@ def flip_to_delaunay(
     - `max_passes`: safety cap on the number of passes (default: $3T + 100$; never reached
       in exact arithmetic since each pass flips at least one edge and the flips are
       bounded by $\\binom{n}{2}$).
+    - `capacity`: as in `flip_pass`.
 
     **Returns:** `(mesh, n_flips)` with `n_flips` the total number of flips.
     """
@@ -243,18 +294,19 @@ def flip_to_delaunay(
     if not (isinstance(rtol, float | int) and rtol >= 0):
         raise ValueError(f"`rtol` must be a non-negative number, got {rtol!r}.")
     dtype = mesh.points.dtype
-    return _flip_loop(mesh, lift, jnp.asarray(rtol, dtype=dtype), jnp.asarray(max_passes))
+    capacity = _check_capacity(capacity, mesh.n_triangles)
+    return _flip_loop(mesh, lift, jnp.asarray(rtol, dtype=dtype), jnp.asarray(max_passes), capacity)
 
 
 @eqx.filter_jit
-def _flip_loop(mesh, lift, rtol, max_passes):
+def _flip_loop(mesh, lift, rtol, max_passes, capacity):
     def cond(carry):
         _, last, passes, _ = carry
         return (last > 0) & (passes < max_passes)
 
     def body(carry):
         m, _, passes, total = carry
-        m, n = _flip_pass(m, lift, rtol, passes)
+        m, n = _flip_pass(m, lift, rtol, passes, capacity)
         return m, n, passes + 1, total + n
 
     init = (mesh, jnp.int32(1), jnp.asarray(0, dtype=max_passes.dtype), jnp.int32(0))

@@ -283,3 +283,16 @@ def test_flip_rejects_bad_rtol():
     mesh = dm.delaunay(np.random.default_rng(0).random((10, 2)))
     with pytest.raises(ValueError, match="rtol"):
         dm.flip_to_delaunay(mesh, rtol=-1.0)
+
+
+@pytest.mark.parametrize("capacity", [1, 4, 10_000])
+def test_small_capacity_still_reaches_delaunay(capacity):
+    pts = np.random.default_rng(8).random((60, 2))
+    dt = dm.delaunay(pts)
+    bad = dm.Mesh.from_arrays(pts, scramble(dt, 300, 8))
+    out, flips = flip(bad, capacity=capacity)
+    assert tri_set(out.triangles) == tri_set(dt.triangles)
+    one, n1 = dm.flip_pass(bad, capacity=capacity)
+    assert int(n1) <= capacity
+    with pytest.raises(ValueError, match="capacity"):
+        dm.flip_pass(bad, capacity=0)
