@@ -12,6 +12,16 @@ _jax.config.update("jax_enable_x64", True)
 
 from . import io as io
 from ._delaunay import delaunay as delaunay, lower_hull_triangles as lower_hull_triangles
+from ._density import (
+    AbstractDensity as AbstractDensity,
+    DensityFunction as DensityFunction,
+    GaussianBumps as GaussianBumps,
+    GridDensity as GridDensity,
+    TanhFront as TanhFront,
+    Uniform as Uniform,
+    as_density as as_density,
+    check_density as check_density,
+)
 from ._domain import (
     Polygon as Polygon,
     disk as disk,
@@ -19,6 +29,20 @@ from ._domain import (
     rectangle as rectangle,
     square_with_hole as square_with_hole,
     unit_square as unit_square,
+)
+from ._energy._base import (
+    AbstractEnergy as AbstractEnergy,
+    CVTEnergy as CVTEnergy,
+    ODTEnergy as ODTEnergy,
+)
+from ._energy._cvt import cvt_gradient as cvt_gradient
+from ._energy._odt import (
+    odt_energy as odt_energy,
+    odt_energy_closed_form as odt_energy_closed_form,
+    odt_energy_quadrature as odt_energy_quadrature,
+    odt_energy_simplices as odt_energy_simplices,
+    odt_gradient as odt_gradient,
+    odt_update as odt_update,
 )
 from ._flip import (
     DEFAULT_RTOL as DEFAULT_RTOL,
@@ -62,6 +86,13 @@ from ._metrics import (
     weighted_edge_sum as weighted_edge_sum,
 )
 from ._quadrature import integrate as integrate, triangle_quadrature as triangle_quadrature
+from ._voronoi import (
+    VoronoiCells as VoronoiCells,
+    cell_moments as cell_moments,
+    halfplanes as halfplanes,
+    vertex_rings as vertex_rings,
+    voronoi_cells as voronoi_cells,
+)
 from .io import read_mesh as read_mesh, write_mesh as write_mesh
 
 
