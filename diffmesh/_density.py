@@ -56,8 +56,12 @@ class GaussianBumps(AbstractDensity):
 
     def __call__(self, x):
         x = jnp.asarray(x)
-        d2 = jnp.sum((x[..., None, :] - self.centers) ** 2, axis=-1)
-        return self.base + jnp.sum(self.amplitudes * jnp.exp(-d2 / (2 * self.widths**2)), -1)
+        lead = (1,) * (x.ndim - 1)
+        c = self.centers.reshape(lead + self.centers.shape)
+        d2 = jnp.sum((x[..., None, :] - c) ** 2, axis=-1)
+        a = self.amplitudes.reshape(lead + self.amplitudes.shape)
+        s = self.widths.reshape(lead + self.widths.shape)
+        return self.base + jnp.sum(a * jnp.exp(-d2 / (2 * s**2)), axis=-1)
 
 
 class TanhFront(AbstractDensity):

@@ -150,7 +150,7 @@ def voronoi_cells(
     tri = mesh.triangles
     t_first = ring[:, 0]
     t_last = jnp.take_along_axis(ring, jnp.maximum(n_valid - 1, 0)[:, None], axis=1)[:, 0]
-    idx = jnp.arange(pts.shape[0])
+    idx = jnp.arange(pts.shape[0], dtype=tri.dtype)
 
     def other_vertex(t, offset):
         row = tri[jnp.maximum(t, 0)]
@@ -160,7 +160,9 @@ def voronoi_cells(
     a = pts[other_vertex(t_first, 1)]  # outgoing boundary edge v -> a
     b = pts[other_vertex(t_last, 2)]  # incoming boundary edge b -> v
     span = jnp.max(edges.reshape(-1, 2), axis=0) - jnp.min(edges.reshape(-1, 2), axis=0)
-    far = 4.0 * (jnp.linalg.norm(span) + jnp.max(jnp.abs(pts - jnp.mean(pts, axis=0))))
+    far = 4.0 * (
+        jnp.linalg.norm(span) + jnp.max(jnp.abs(pts - jnp.mean(pts, axis=0, keepdims=True)))
+    )
     d1 = a - pts
     n1 = jnp.stack([d1[:, 1], -d1[:, 0]], axis=1)
     d2 = pts - b
@@ -200,7 +202,7 @@ def cell_moments(cells: VoronoiCells, sites: Float[Array, "n_points 2"], rho, de
         + bary[None, None, :, 2:3] * e2[:, :, None, :]
     )
     r = rho(x)  # (N, S, Q)
-    wa = area[..., None] * w
+    wa = area[..., None] * w[None, None, :]
     mass = jnp.sum(wa * r, axis=(1, 2))
     first = jnp.sum((wa * r)[..., None] * x, axis=(1, 2))
     dx = x - p0[:, :, None, :]

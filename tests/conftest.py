@@ -1,10 +1,12 @@
 """Strict test configuration: x64, strict dtype and rank promotion, runtime shape checks.
 
 Warnings are errors (pyproject.toml). The jaxtyping import hook checks the shape
-annotations of every public function at call time with beartype.
+annotations of every public function at call time with beartype (with PEP 484's numeric
+tower, so an `int` is accepted where a `float` is annotated).
 """
 
 import jax
+from beartype import BeartypeConf, beartype
 from jaxtyping import install_import_hook
 
 
@@ -12,5 +14,7 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
-with install_import_hook("diffmesh", "beartype.beartype"):
+typechecker = beartype(conf=BeartypeConf(is_pep484_tower=True))
+
+with install_import_hook("diffmesh", "conftest.typechecker"):
     import diffmesh  # noqa: F401

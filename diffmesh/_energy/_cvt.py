@@ -8,6 +8,7 @@ points of $E$.
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -15,13 +16,16 @@ from .._mesh import Mesh
 from .._voronoi import cell_moments, voronoi_cells
 
 
+@eqx.filter_jit
 def cvt_terms(points, mesh: Mesh, rho, edges, max_degree: int, degree: int):
     """Per-site mass, centroid and energy term; sites that must be excluded get zeros.
 
     With `edges` (a convex domain) every site is free and its cell is clipped to
     $\\Omega$. Without, only interior vertices have cells (the mesh-smoothing variant).
     """
-    m = mesh.with_points(points) if points is not mesh.points else mesh
+    # jit-compiled as a unit: op-by-op dispatch of the clipping is far slower than one
+    # compiled call (and nested under an outer jit it is simply inlined)
+    m = eqx.tree_at(lambda x: x.points, mesh, points)
     cells = voronoi_cells(m, edges, max_degree)
     mass, first, energy = cell_moments(cells, m.points, rho, degree)
     centroid = first / jnp.where(mass > 0, mass, 1.0)[:, None]

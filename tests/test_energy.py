@@ -1,0 +1,425 @@
+"""The energy-gradient verification suite: ODT and CVT, with and without density,
+for |x|^2 and for a general convex u."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.spatial
+from jax.test_util import check_grads
+
+import diffmesh as dm
+
+
+SIZES = [10, 100, 1000, 10_000]
+
+
+def square_mesh(n, seed, kind="random"):
+    if n < 30:  # the four corners plus random interior points
+        rng = np.random.default_rng(seed)
+        corners = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+        pts = np.vstack([corners, rng.uniform(0.05, 0.95, (n - 4, 2))])
+        return dm.delaunay(pts, domain=dm.unit_square())
+    return dm.initial_mesh(dm.unit_square(), n, kind=kind, seed=seed)
+
+
+def big_square_mesh(n, seed):
+    return dm.initial_mesh(dm.rectangle(-5, -5, 5, 5), n, kind="jittered", seed=seed)
+
+
+def interior(mesh):
+    return np.asarray(mesh.vertex_kind) == dm.VertexKind.INTERIOR
+
+
+def deep_interior(mesh):
+    """Interior vertices whose neighbours are all interior.
+
+    In the interior-cells CVT, a cell edge shared with a boundary vertex (which has no
+    cell) moves without a compensating term, so $2 m_i (p_i - c_i)$ is the gradient only
+    away from the boundary.
+    """
+    free = interior(mesh)
+    tri = np.asarray(mesh.triangles)
+    bad = np.zeros(len(free), dtype=bool)
+    touches = (~free[tri]).any(axis=1)
+    bad[tri[touches].reshape(-1)] = True
+    return free & ~bad
+
+
+def rel_err(a, b, mask=None):
+    a, b = np.asarray(a), np.asarray(b)
+    if mask is not None:
+        a, b = a[mask], b[mask]
+    return np.abs(a - b).max() / max(np.abs(b).max(), 1e-300)
+
+
+BUMP = dm.GaussianBumps([[0.3, 0.6], [0.8, 0.2]], [0.15, 0.1], [4.0, 2.0], base=1.0)
+
+
+# --------------------------------------------------------------------------------------
+# ODT
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n", SIZES)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_odt_autodiff_equals_seed_gradient(n, seed):
+    mesh = square_mesh(n, seed)
+    g_ad = jax.grad(dm.odt_energy)(mesh.points, mesh.triangles)
+    g_an = dm.odt_gradient(mesh.points, mesh.triangles)
+    assert rel_err(g_ad, g_an, interior(mesh)) <= 1e-10
+
+
+@pytest.mark.parametrize("n", [100, 1000])
+@pytest.mark.parametrize(
+    "u", [dm.ExpSquaredNorm(10.0), dm.QuadraticForm([[2.0, 0.5], [0.5, 0.3]])], ids=["exp", "H"]
+)
+def test_odt_general_u_autodiff_equals_seed_gradient(n, u):
+    mesh = big_square_mesh(n, 0)
+    g_ad = jax.grad(dm.odt_energy)(mesh.points, mesh.triangles, u, None, 14)
+    g_an = dm.odt_gradient(mesh.points, mesh.triangles, u)
+    assert rel_err(g_ad, g_an, interior(mesh)) <= 1e-10
+
+
+def test_closed_form_equals_quadrature_and_quadrature_converges():
+    mesh = square_mesh(200, 3)
+    closed = float(dm.odt_energy_closed_form(mesh.points, mesh.triangles))
+    quad = float(
+        dm.odt_energy_quadrature(mesh.points, mesh.triangles, dm.SquaredNorm(), dm.Uniform(), 2)
+    )
+    assert quad == pytest.approx(closed, rel=1e-13)
+    assert float(
+        dm.odt_energy(mesh.points, mesh.triangles, None, dm.Uniform(2.5))
+    ) == pytest.approx(2.5 * closed, rel=1e-13)
+    # a non-polynomial u: the error falls as the degree rises
+    big = big_square_mesh(300, 0)
+    u = dm.ExpSquaredNorm(10.0)
+    wide = dm.GaussianBumps([[1.0, -2.0]], [2.0], [3.0])  # resolved by the mesh
+    ref = float(dm.odt_energy_quadrature(big.points, big.triangles, u, wide, 30))
+    errs = [
+        abs(float(dm.odt_energy_quadrature(big.points, big.triangles, u, wide, d)) - ref)
+        for d in (1, 3, 6, 10)
+    ]
+    assert errs[0] > errs[1] > errs[2] > errs[3] and errs[3] < 1e-8 * abs(ref)
+
+
+@pytest.mark.parametrize(
+    "u, rho",
+    [(None, BUMP), (dm.ExpSquaredNorm(10.0), None), (dm.ExpSquaredNorm(10.0), BUMP)],
+    ids=["rho", "u", "u+rho"],
+)
+def test_odt_check_grads_orders_1_and_2(u, rho):
+    mesh = square_mesh(25, 0)
+    tri = mesh.triangles
+
+    def f(p):
+        return dm.odt_energy(p, tri, u, rho, 8)
+
+    check_grads(f, (mesh.points,), order=2, modes=("fwd", "rev"), eps=1e-5, rtol=1e-5)
+
+
+def test_odt_hessian_vector_product_matches_finite_differences():
+    mesh = square_mesh(60, 2)
+    tri = mesh.triangles
+    f = lambda p: dm.odt_energy(p, tri, dm.ExpSquaredNorm(3.0), BUMP, 8)
+    g = jax.grad(f)
+    v = jax.random.normal(jax.random.PRNGKey(0), mesh.points.shape)
+    hvp = jax.jvp(g, (mesh.points,), (v,))[1]
+    eps = 1e-5
+    fd = (g(mesh.points + eps * v) - g(mesh.points - eps * v)) / (2 * eps)
+    assert rel_err(hvp, fd) < 1e-6
+
+
+def test_odt_update_zeroes_the_vertex_gradient_and_equals_barycentric_form():
+    mesh = square_mesh(300, 4)
+    pts, tri = mesh.points, mesh.triangles
+    new = dm.odt_update(pts, tri)
+    # seed 000: p_i* = -sum grad|T| (u_j + u_k) / (6 |Omega_i|), |Omega_i| = sum |T| / 3
+    p = np.asarray(pts)[np.asarray(tri)]
+    area = np.asarray(dm.signed_areas(pts, tri))
+    d = np.roll(p, -2, axis=1) - np.roll(p, -1, axis=1)
+    grad_area = 0.5 * np.stack([-d[..., 1], d[..., 0]], axis=-1)
+    uv = (p**2).sum(-1)
+    others = uv.sum(1, keepdims=True) - uv
+    num = np.zeros_like(np.asarray(pts))
+    np.add.at(num, np.asarray(tri).reshape(-1), (grad_area * others[..., None]).reshape(-1, 2))
+    den = np.zeros(len(pts))
+    np.add.at(den, np.asarray(tri).reshape(-1), np.repeat(area, 3))
+    seed_form = -num / (2 * den[:, None])
+    free = interior(mesh)
+    assert rel_err(new, seed_form, free) < 1e-12
+    grad = jax.grad(dm.odt_energy)
+    for i in np.flatnonzero(free)[:12]:
+        moved = pts.at[i].set(new[i])
+        gi = np.asarray(grad(moved, tri)[i])
+        g0 = np.asarray(grad(pts, tri)[i])
+        assert np.linalg.norm(gi) <= 1e-10 * max(np.linalg.norm(g0), 1e-12) + 1e-15
+
+
+@pytest.mark.parametrize(
+    "u",
+    [
+        dm.ExpSquaredNorm(10.0),
+        dm.QuadraticForm([[2.0, 0.5], [0.5, 0.3]]),
+        dm.ConvexFunction(lambda x: jnp.sum(x**4) + jnp.sum(x * x)),
+    ],
+    ids=["exp", "H", "callable"],
+)
+def test_general_u_update_zeroes_the_vertex_gradient(u):
+    mesh = big_square_mesh(200, 1)
+    pts, tri = mesh.points, mesh.triangles
+    new = dm.odt_update(pts, tri, u)
+    for i in np.flatnonzero(interior(mesh))[:8]:
+        moved = pts.at[i].set(new[i])
+        gi = np.asarray(dm.odt_gradient(moved, tri, u)[i])
+        g0 = np.asarray(dm.odt_gradient(pts, tri, u)[i])
+        assert np.linalg.norm(gi) <= 1e-9 * np.linalg.norm(g0)
+
+
+def test_odt_decreases_along_negative_gradient_and_invariances():
+    mesh = square_mesh(200, 5)
+    pts, tri = mesh.points, mesh.triangles
+    e = lambda p: dm.odt_energy(p, tri)
+    g = jax.grad(e)(pts)
+    g = jnp.where(jnp.asarray(interior(mesh))[:, None], g, 0.0)
+    assert float(e(pts - 1e-3 * g / jnp.abs(g).max() * 1e-2)) < float(e(pts))
+    th = 0.7
+    R = jnp.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    base = float(e(pts))
+    assert float(e(pts + jnp.array([[3.0, -7.0]]))) == pytest.approx(base, rel=1e-12)
+    assert float(e(pts @ R.T)) == pytest.approx(base, rel=1e-12)
+    assert float(e(2.5 * pts)) == pytest.approx(2.5**4 * base, rel=1e-12)
+
+
+def test_odt_gradients_in_density_and_u_parameters():
+    mesh = big_square_mesh(150, 2)
+    pts, tri = mesh.points, mesh.triangles
+    rho = dm.GaussianBumps([[1.0, -2.0]], [1.5], [3.0])
+
+    def energy(rho, u):
+        return dm.odt_energy(pts, tri, u, rho, 10)
+
+    u = dm.ExpSquaredNorm(10.0)
+    g_rho, g_u = jax.grad(energy, argnums=(0, 1))(rho, u)
+    h = 1e-6
+    for name, getter in [("amplitudes", lambda r: r.amplitudes), ("widths", lambda r: r.widths)]:
+        plus = eqx.tree_at(getter, rho, getter(rho) + h)
+        minus = eqx.tree_at(getter, rho, getter(rho) - h)
+        fd = (energy(plus, u) - energy(minus, u)) / (2 * h)
+        assert float(getter(g_rho)[0]) == pytest.approx(float(fd), rel=1e-6), name
+    fd_u = (energy(rho, dm.ExpSquaredNorm(10.0 + h)) - energy(rho, dm.ExpSquaredNorm(10.0 - h))) / (
+        2 * h
+    )
+    assert float(g_u.scale) == pytest.approx(float(fd_u), rel=1e-6)
+
+
+def test_odt_energy_in_3d_on_tetrahedra():
+    rng = np.random.default_rng(0)
+    pts = rng.random((60, 3))
+    tets = scipy.spatial.Delaunay(pts).simplices
+    e = dm.odt_energy_simplices(pts, tets)
+    # lifted form: sum |tau|/(d+1) sum u_k - int_tau u, exact for the quadratic u
+    p = pts[tets]
+    vol = np.abs(np.linalg.det(p[:, 1:] - p[:, :1])) / 6
+    s = (p**2).sum(-1).sum(1)
+    int_u = vol / 20 * (s + (p.sum(1) ** 2).sum(-1))
+    lifted = np.sum(vol / 4 * s - int_u)
+    assert float(e) == pytest.approx(lifted, rel=1e-11)
+    hull = np.unique(scipy.spatial.ConvexHull(pts).simplices)
+    free = np.setdiff1d(np.arange(len(pts)), hull)
+    g = np.asarray(jax.grad(dm.odt_energy_simplices)(jnp.asarray(pts), tets))
+
+    # seed 002 (3.1) in 3D: grad = sum grad|tau| sum u_k / 4 + |tau|/4 grad u(p_i)
+    def vol_signed(q):
+        return jnp.linalg.det(q[:, 1:] - q[:, :1]) / 6
+
+    pj = jnp.asarray(p)
+    sign = jnp.sign(vol_signed(pj))
+    gvol = jax.grad(lambda q: jnp.sum(sign * vol_signed(q)))(pj)  # (T, 4, 3)
+    per = gvol * jnp.asarray(s)[:, None, None] / 4 + jnp.asarray(vol)[:, None, None] / 4 * 2 * pj
+    an = np.zeros_like(pts)
+    np.add.at(an, tets.reshape(-1), np.asarray(per).reshape(-1, 3))
+    assert rel_err(g[free], an[free]) < 1e-10
+    check_grads(lambda q: dm.odt_energy_simplices(q, tets), (jnp.asarray(pts),), order=2, eps=1e-5)
+
+
+# --------------------------------------------------------------------------------------
+# CVT
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "n, mode",
+    [(n, "clipped") for n in SIZES] + [(n, "interior") for n in SIZES[1:]],
+)  # a 10-vertex mesh has no vertex away from the boundary for the interior variant
+def test_cvt_autodiff_equals_2m_p_minus_c(n, mode):
+    mesh = square_mesh(n, n)
+    energy = dm.CVTEnergy(domain=dm.unit_square() if mode == "clipped" else None)
+    g_ad = jax.grad(energy)(mesh.points, mesh)
+    g_an = energy.gradient(mesh)
+    mask = None if mode == "clipped" else deep_interior(mesh)
+    assert mask is None or mask.sum() >= 10
+    assert rel_err(g_ad, g_an, mask) <= 1e-10
+
+
+@pytest.mark.parametrize("mode", ["clipped", "interior"])
+def test_cvt_with_density_gradient(mode):
+    mesh = square_mesh(300, 1, kind="jittered")
+    energy = dm.CVTEnergy(
+        rho=BUMP, domain=dm.unit_square() if mode == "clipped" else None, degree=12
+    )
+    g_ad = jax.grad(energy)(mesh.points, mesh)
+    g_an = energy.gradient(mesh)
+    mask = None if mode == "clipped" else deep_interior(mesh)
+    # exact only for exact integrals: the gap is the derivative of the quadrature error
+    assert rel_err(g_ad, g_an, mask) <= 1e-8
+
+
+def test_cvt_with_interior_sites_only_in_convex_domain():
+    # all sites free: sites need not sit on the boundary of the clipping domain
+    pts = np.random.default_rng(0).uniform(0.2, 0.8, (80, 2))
+    mesh = dm.delaunay(pts)
+    energy = dm.CVTEnergy(domain=dm.unit_square())
+    _, mass, _, _ = energy.terms(mesh.points, mesh)
+    assert float(jnp.sum(mass)) == pytest.approx(1.0, rel=1e-12)
+    assert rel_err(jax.grad(energy)(mesh.points, mesh), energy.gradient(mesh)) <= 1e-10
+
+
+def test_cvt_check_grads():
+    mesh = square_mesh(40, 3, kind="jittered")
+    energy = dm.CVTEnergy(rho=BUMP, domain=dm.unit_square(), degree=6)
+    check_grads(
+        lambda p: energy(p, mesh),
+        (mesh.points,),
+        order=2,
+        modes=("fwd", "rev"),
+        eps=1e-6,
+        rtol=1e-4,
+    )
+
+
+def test_cvt_masses_and_monte_carlo():
+    domain = dm.unit_square()
+    mesh = square_mesh(150, 7)
+    uni = dm.CVTEnergy(domain=domain)
+    _, mass, _, e_terms = uni.terms(mesh.points, mesh)
+    assert float(jnp.sum(mass)) == pytest.approx(1.0, rel=1e-12)
+    assert bool(jnp.all(mass > 0))
+    dens = dm.CVTEnergy(rho=BUMP, domain=domain, degree=12)
+    _, mass_r, _, e_r = dens.terms(mesh.points, mesh)
+    fine = dm.initial_mesh(domain, 3000, kind="jittered", seed=0)
+    total = float(dm.integrate(fine, BUMP, degree=14))
+    assert float(jnp.sum(mass_r)) == pytest.approx(total, rel=1e-9)
+    # Monte Carlo with nearest-site sampling, within 3 standard errors
+    rng = np.random.default_rng(1)
+    x = rng.random((400_000, 2))
+    dist, _ = scipy.spatial.cKDTree(np.asarray(mesh.points)).query(x)
+    for e, w in [(e_terms, np.ones(len(x))), (e_r, np.asarray(BUMP(jnp.asarray(x))))]:
+        samples = w * dist**2
+        se = samples.std() / np.sqrt(len(x))
+        assert abs(float(jnp.sum(e)) - samples.mean()) < 3 * se
+
+
+def test_lloyd_map_is_the_centroid_and_decreases_energy():
+    mesh = square_mesh(200, 8, kind="jittered")
+    energy = dm.CVTEnergy(domain=dm.unit_square())
+    new = energy.update(mesh)
+    e0 = float(energy.value(mesh))
+    mesh2, _ = dm.flip_to_delaunay(mesh.with_points(new))
+    assert float(energy.value(mesh2)) < e0
+    _, mass, cen, _ = energy.terms(mesh.points, mesh)
+    assert np.allclose(np.asarray(new), np.asarray(cen))
+    interior_only = dm.CVTEnergy()
+    kept = np.asarray(interior_only.update(mesh))[~interior(mesh)]
+    assert np.array_equal(kept, np.asarray(mesh.points)[~interior(mesh)])
+
+
+def test_cvt_invariances():
+    mesh = square_mesh(150, 9, kind="jittered")
+    energy = dm.CVTEnergy()  # interior cells: no domain to move along
+    base = float(energy.value(mesh))
+    th = 1.1
+    R = jnp.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    for new, factor in [
+        (mesh.points + jnp.array([[5.0, 2.0]]), 1.0),
+        (mesh.points @ R.T, 1.0),
+        (3.0 * mesh.points, 81.0),
+    ]:
+        assert float(energy(new, mesh)) == pytest.approx(factor * base, rel=1e-11)
+
+
+def test_cvt_density_parameter_gradient():
+    mesh = square_mesh(150, 10, kind="jittered")
+    rho = dm.TanhFront(normal=(1.0, 0.3), offset=0.5, width=0.1, low=1.0, high=5.0)
+
+    def f(r):
+        return dm.CVTEnergy(rho=r, domain=dm.unit_square(), degree=8)(mesh.points, mesh)
+
+    g = jax.grad(f)(rho)
+    h = 1e-6
+    for getter in (lambda r: r.high, lambda r: r.offset, lambda r: r.width):
+        fd = (
+            f(eqx.tree_at(getter, rho, getter(rho) + h))
+            - f(eqx.tree_at(getter, rho, getter(rho) - h))
+        ) / (2 * h)
+        assert float(getter(g)) == pytest.approx(float(fd), rel=1e-6, abs=1e-12)
+
+
+# --------------------------------------------------------------------------------------
+# Bad input, jit, vmap
+# --------------------------------------------------------------------------------------
+
+
+def test_bad_density_and_u():
+    mesh = square_mesh(100, 0)
+    with pytest.raises(ValueError, match="rho.*negative"):
+        dm.ODTEnergy(rho=lambda x: x[0] - 0.5).validate(mesh)
+    with pytest.raises(ValueError, match="rho.*not finite"):
+        dm.CVTEnergy(rho=lambda x: 1.0 / x[0]).validate(mesh)
+    with pytest.raises(ValueError, match="u.*not convex"):
+        dm.ODTEnergy(u=lambda x: -jnp.sum(x * x)).validate(mesh)
+    with pytest.raises(ValueError, match="domain.*not convex"):
+        dm.CVTEnergy(domain=dm.l_shape())
+    with pytest.raises(ValueError, match="positive definite"):
+        dm.ODTEnergy(u=np.array([[1.0, 0.0], [0.0, -1.0]]))
+    p = np.asarray(mesh.points).copy()
+    t = np.asarray(mesh.triangles)[0]
+    p[t[0]] = p[t[1]] + 2.0 * (p[t[2]] - p[t[1]])
+    with pytest.raises(ValueError, match="inverted"):
+        dm.ODTEnergy().validate(mesh.with_points(p))
+
+
+def test_degree_overflow_is_an_error_under_jit():
+    # a fan: vertex 0 has degree 10 > max_degree 8
+    t = np.linspace(0, 2 * np.pi, 11)[:-1]
+    pts = np.vstack([[0.0, 0.0], np.stack([np.cos(t), np.sin(t)], 1)])
+    tris = [[0, 1 + i, 1 + (i + 1) % 10] for i in range(10)]
+    mesh = dm.Mesh.from_arrays(pts, tris)
+    energy = dm.CVTEnergy(max_degree=8)
+    cells = dm.voronoi_cells(mesh, None, max_degree=8)
+    assert bool(cells.overflow[0]) and not bool(cells.overflow[1:].any())
+    with pytest.raises(Exception, match="max_degree"):
+        jax.block_until_ready(eqx.filter_jit(energy.value)(mesh))
+    assert float(dm.CVTEnergy(max_degree=10).value(mesh)) > 0
+
+
+def test_energies_compile_once_and_vmap():
+    meshes = [square_mesh(100, s, kind="jittered") for s in range(3)]
+    shapes = {(m.n_points, m.n_triangles) for m in meshes}
+    assert len(shapes) == 1  # jittered meshes of one domain and n share their shape
+    for energy in (dm.ODTEnergy(), dm.CVTEnergy(domain=dm.unit_square())):
+
+        @eqx.filter_jit
+        @eqx.debug.assert_max_traces(max_traces=1)
+        def value_and_grad(m, energy=energy):
+            return jax.value_and_grad(energy)(m.points, m)
+
+        outs = [value_and_grad(m) for m in meshes]
+        batch = jax.tree.map(lambda *x: jnp.stack(x), *meshes)
+        vals, grads = jax.vmap(lambda m, energy=energy: jax.value_and_grad(energy)(m.points, m))(
+            batch
+        )
+        for i, (v, g) in enumerate(outs):
+            assert float(vals[i]) == pytest.approx(float(v), rel=1e-13)
+            assert np.allclose(np.asarray(grads[i]), np.asarray(g), rtol=1e-12, atol=1e-15)
