@@ -86,6 +86,13 @@ from ._metrics import (
     weighted_edge_sum as weighted_edge_sum,
 )
 from ._quadrature import integrate as integrate, triangle_quadrature as triangle_quadrature
+from ._solve import (
+    Optimizer as Optimizer,
+    Result as Result,
+    Solution as Solution,
+    make_optimizer as make_optimizer,
+    optimize as optimize,
+)
 from ._voronoi import (
     VoronoiCells as VoronoiCells,
     cell_moments as cell_moments,

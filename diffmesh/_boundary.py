@@ -1,0 +1,93 @@
+"""Boundary handling for moving vertices: sliding along segments, fixed corners, and the
+largest step that keeps every triangle positively oriented."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._mesh import Mesh, VertexKind
+
+
+def tangents(mesh: Mesh) -> tuple[Float[Array, "n_points 2"], Float[Array, "n_points 2"]]:
+    """For every vertex: a point on its segment and the unit tangent (zero if not sliding)."""
+    seg = mesh.segments
+    if seg.shape[0] == 0:
+        z = jnp.zeros_like(mesh.points)
+        return mesh.points, z
+    s = jnp.maximum(mesh.vertex_segment, 0)
+    a = seg[s, 0]
+    d = seg[s, 1] - a
+    t = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+    sliding = (mesh.vertex_kind == VertexKind.SLIDING)[:, None]
+    return jnp.where(sliding, a, mesh.points), jnp.where(sliding, t, 0.0)
+
+
+def constrain_displacement(mesh: Mesh, d, *, fix_boundary: bool = False):
+    """Keep interior moves, project sliding moves on their tangent, zero fixed ones."""
+    kind = mesh.vertex_kind
+    _, t = tangents(mesh)
+    tang = jnp.sum(d * t, axis=-1, keepdims=True) * t
+    interior = (kind == VertexKind.INTERIOR)[:, None]
+    sliding = (kind == VertexKind.SLIDING)[:, None] & (not fix_boundary)
+    return jnp.where(interior, d, jnp.where(sliding, tang, 0.0))
+
+
+def project_points(mesh: Mesh, y, p0):
+    """Map free coordinates `y` to admissible points: fixed vertices at `p0`, sliding
+    vertices on their segment line, interior vertices at `y`.
+
+    Used as the parameterisation of the solver methods, so the gradient they see is the
+    tangential (projected) gradient and zero on fixed vertices.
+    """
+    kind = mesh.vertex_kind
+    a, t = tangents(mesh)
+    on_line = a + jnp.sum((y - a) * t, axis=-1, keepdims=True) * t
+    interior = (kind == VertexKind.INTERIOR)[:, None]
+    sliding = (kind == VertexKind.SLIDING)[:, None]
+    return jnp.where(interior, y, jnp.where(sliding, on_line, p0))
+
+
+def max_feasible_step(points, triangles, d) -> Float[Array, ""]:
+    """Largest $\\alpha$ such that $P + s\\,d$ keeps every triangle positively oriented
+    for all $s \\in [0, \\alpha)$ (may be `inf`).
+
+    Per triangle the doubled area along the step is the quadratic
+    $A(s) = A_0 + b\\,s + c\\,s^2$ with $A_0 = e_1\\times e_2$,
+    $b = e_1\\times f_2 + f_1\\times e_2$, $c = f_1\\times f_2$ ($e_k$ the edge vectors, $f_k$
+    their changes); its smallest positive root bounds the step.
+    """
+    p = points[triangles]
+    q = d[triangles]
+    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    f1, f2 = q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]
+
+    def cross(u, v):
+        return u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+
+    a0 = cross(e1, e2)
+    b = cross(e1, f2) + cross(f1, e2)
+    c = cross(f1, f2)
+    disc = b * b - 4.0 * c * a0
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    qq = -0.5 * (b + jnp.where(b >= 0, sq, -sq))
+    inf = jnp.asarray(jnp.inf, dtype=points.dtype)
+    safe_q = jnp.where(qq == 0, 1.0, qq)
+    safe_c = jnp.where(c == 0, 1.0, c)
+    r1 = jnp.where((c != 0) & (disc >= 0), qq / safe_c, inf)
+    r2 = jnp.where((qq != 0) & (disc >= 0), a0 / safe_q, inf)
+    lin = jnp.where((c == 0) & (b < 0), -a0 / jnp.where(b == 0, 1.0, b), inf)
+    roots = jnp.stack([r1, r2, lin], axis=-1)
+    roots = jnp.where(roots > 0, roots, inf)
+    return jnp.min(roots)
+
+
+def local_spacing(mesh: Mesh) -> Float[Array, " n_points"]:
+    """Shortest incident edge length of every vertex."""
+    p = mesh.points[mesh.triangles]
+    ell = jnp.linalg.norm(jnp.roll(p, -1, axis=1) - p, axis=-1)  # edge (k, k+1)
+    ends = jnp.stack([mesh.triangles, jnp.roll(mesh.triangles, -1, axis=1)], axis=-1)
+    n = mesh.points.shape[0]
+    big = jnp.full(n, jnp.inf, dtype=mesh.points.dtype)
+    out = big.at[ends[..., 0].reshape(-1)].min(ell.reshape(-1))
+    return out.at[ends[..., 1].reshape(-1)].min(ell.reshape(-1))

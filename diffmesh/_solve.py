@@ -1,0 +1,483 @@
+"""The optimisation loop: flips interleaved with vertex updates, all inside one jit.
+
+``000_6d9cd82716772d5f.txt`` "Basic algorithm" and ``002_37b963742fc69a97.txt`` §2–3:
+alternate "fix the points, optimise the connectivity" (Lawson flips for the lift of the
+energy's own $u$, so the connectivity is $DT_u$) with "fix the connectivity, optimise the
+points" (a closed-form fixed-point update, or a step of an optimistix minimiser driven
+through its `init`/`step` API so that flips can run between steps).
+
+Every iteration is one body of a `lax.while_loop` with static shapes; progress reaches
+the host once per chunk of iterations. No step ever leaves an inverted triangle:
+fixed-point updates are limited by `max_feasible_step` (times a safety factor) and then
+backtracked until the energy does not increase; solver steps see an energy of $+\\infty$
+on inverted meshes, so their Armijo line search rejects such trials.
+
+Quasi-Newton memory after a flip: a flip changes the energy function itself (new
+connectivity), so by default (`memory="reset"`) the solver state is re-initialised at the
+current point whenever a pass flipped at least one edge, and the history records it
+(`reset`). `memory="keep"` keeps the curvature pairs and the last function value, which
+were computed for the previous connectivity (flips only lower the ODT energy, so the
+stale value makes the next Armijo test more lenient, not unsafe: inverted trials are still
+rejected).
+"""
+
+from __future__ import annotations
+
+import enum
+import time
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from ._boundary import (
+    constrain_displacement,
+    local_spacing,
+    max_feasible_step,
+    project_points,
+)
+from ._domain import Polygon
+from ._energy._base import AbstractEnergy, CVTEnergy, ODTEnergy
+from ._flip import DEFAULT_RTOL, _count_illegal, _flip_loop, default_capacity
+from ._functions import AbstractConvexFunction, SquaredNorm
+from ._mesh import Mesh
+from ._metrics import count_inverted, min_angle
+
+
+class Result(enum.IntEnum):
+    """Result codes of `optimize` (`Solution.result`)."""
+
+    SUCCESSFUL = 0
+    """A stopping tolerance was met."""
+    MAX_STEPS_REACHED = 1
+    """`max_steps` iterations without meeting a tolerance."""
+    STALLED = 2
+    """No admissible step made progress; the last valid mesh is returned."""
+    NONFINITE = 3
+    """The energy became non-finite; the last finite mesh is returned."""
+
+
+FIXED_POINT_METHODS = ("odt-fixed-point", "cvt-lloyd")
+SOLVER_METHODS = ("lbfgs", "bfgs", "nonlinear-cg", "gradient-descent")
+METHODS = FIXED_POINT_METHODS + SOLVER_METHODS
+FLIP_SCHEDULES = ("every", "interval", "violation", "never")
+HISTORY_KEYS = (
+    "energy",
+    "grad_norm",
+    "max_displacement",
+    "flips",
+    "min_angle_deg",
+    "n_inverted",
+    "step_size",
+    "reset",
+)
+
+
+class _ArmijoGradientDescent(optx.AbstractGradientDescent):
+    """Steepest descent with a backtracking Armijo line search (optimistix's
+    `GradientDescent` uses a fixed learning rate, which could accept an inverted mesh)."""
+
+    rtol: float
+    atol: float
+    norm: Callable = optx.max_norm
+    descent: optx.SteepestDescent = optx.SteepestDescent()
+    search: optx.BacktrackingArmijo = optx.BacktrackingArmijo()
+
+
+def _make_solver(method: str):
+    tol = dict(rtol=1e-14, atol=1e-300)
+    if method == "lbfgs":
+        return optx.LBFGS(**tol)
+    if method == "bfgs":
+        return optx.BFGS(**tol)
+    if method == "nonlinear-cg":
+        return optx.NonlinearCG(**tol)
+    return _ArmijoGradientDescent(**tol)
+
+
+class Solution(eqx.Module):
+    """What `optimize` returns.
+
+    **Fields:** `mesh` (the final mesh, always valid), `result` (a `Result` code),
+    `n_steps`, `history` (dict of per-iteration NumPy arrays, keys `HISTORY_KEYS`; entry
+    `k` describes the mesh after iteration `k + 1`, with entry 0 of `energy` etc. being
+    the initial mesh), `wall_time_s`, `compile_time_s`.
+    """
+
+    mesh: Mesh
+    result: int
+    n_steps: int
+    history: dict
+    wall_time_s: float
+    compile_time_s: float
+
+    @property
+    def result_name(self) -> str:
+        return Result(self.result).name.lower()
+
+
+class Optimizer(eqx.Module):
+    """A configured optimisation problem: pure JAX `init` / `run` / `solve`.
+
+    Build it with `make_optimizer` (or let `optimize` do it). `solve(mesh)` is a pure
+    function of the mesh, so it can be `jax.vmap`-ed over a batch of same-shape meshes.
+    """
+
+    energy: AbstractEnergy
+    lift: AbstractConvexFunction
+    solver: optx.AbstractMinimiser | None
+    method: str = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+    flip: str = eqx.field(static=True)
+    flip_every: int = eqx.field(static=True)
+    fix_boundary: bool = eqx.field(static=True)
+    memory: str = eqx.field(static=True)
+    capacity: int = eqx.field(static=True)
+    safety: float
+    rtol: float
+    gtol: float
+    xtol: float
+    flip_rtol: float
+
+    # -- pieces ------------------------------------------------------------------------
+
+    def _objective(self, y, mesh):
+        p = project_points(mesh, y, mesh.points)
+        e = self.energy(p, mesh)
+        bad = count_inverted(_with_points(mesh, p)) > 0
+        return jnp.where(bad | ~jnp.isfinite(e), jnp.inf, e), None
+
+    def _grad_norm(self, mesh):
+        e, g = jax.value_and_grad(self.energy)(mesh.points, mesh)
+        g = constrain_displacement(mesh, g, fix_boundary=self.fix_boundary)
+        return e, jnp.max(jnp.abs(g))
+
+    def _flip(self, mesh, k):
+        if self.flip == "never":
+            return mesh, jnp.int32(0)
+        dtype = mesh.points.dtype
+        rtol = jnp.asarray(self.flip_rtol, dtype=dtype)
+
+        def do(m):
+            return _flip_loop(
+                m, self.lift, rtol, jnp.asarray(3 * m.n_triangles + 100), self.capacity
+            )
+
+        if self.flip == "every":
+            return do(mesh)
+        if self.flip == "interval":
+            due = (k + 1) % self.flip_every == 0
+        else:  # "violation"
+            due = _count_illegal(mesh, self.lift, rtol) > 0
+        return jax.lax.cond(due, do, lambda m: (m, jnp.int32(0)), mesh)
+
+    def _fixed_point_update(self, mesh):
+        p = mesh.points
+        d = constrain_displacement(
+            mesh, self.energy.update(mesh) - p, fix_boundary=self.fix_boundary
+        )
+        amax = max_feasible_step(p, mesh.triangles, d)
+        alpha = jnp.minimum(1.0, self.safety * amax)
+        e0 = self.energy(p, mesh)
+        slack = 1e-14 * jnp.abs(e0)  # rounding: equal energies are not an increase
+
+        def cond(c):
+            a, e1, it = c
+            return ((e1 > e0 + slack) | ~jnp.isfinite(e1)) & (it < 40)
+
+        def body(c):
+            a, _, it = c
+            a = 0.5 * a
+            return a, self.energy(p + a * d, mesh), it + 1
+
+        alpha, e1, _ = jax.lax.while_loop(cond, body, (alpha, self.energy(p + alpha * d, mesh), 0))
+        ok = (e1 <= e0 + slack) & jnp.isfinite(e1)
+        alpha = jnp.where(ok, alpha, 0.0)
+        new = project_points(mesh, p + alpha * d, p)
+        return _with_points(mesh, new), alpha
+
+    # -- the loop ----------------------------------------------------------------------
+
+    def init(self, mesh: Mesh):
+        """The loop carry for a mesh (energy, history buffers, solver state)."""
+        dtype = mesh.points.dtype
+        e, gn = self._grad_norm(mesh)
+        hist = {k: jnp.zeros(self.max_steps + 1, dtype=dtype) for k in HISTORY_KEYS}
+        hist["energy"] = hist["energy"].at[0].set(e)
+        hist["grad_norm"] = hist["grad_norm"].at[0].set(gn)
+        hist["min_angle_deg"] = hist["min_angle_deg"].at[0].set(min_angle(mesh, degrees=True))
+        hist["n_inverted"] = hist["n_inverted"].at[0].set(count_inverted(mesh))
+        state = self._solver_init(mesh.points, mesh)
+        return dict(
+            mesh=mesh,
+            y=mesh.points,
+            state=state,
+            k=jnp.int32(0),
+            done=jnp.asarray(False),
+            result=jnp.int32(Result.MAX_STEPS_REACHED),
+            energy=e,
+            stuck=jnp.int32(0),
+            hist=hist,
+        )
+
+    def _solver_init(self, y, mesh):
+        """Only the array part of the solver state travels in the loop carry; its static
+        part (e.g. the jaxpr of a linear operator) is rebuilt by tracing `init` and must
+        not change between steps, as in optimistix's own loop."""
+        if self.solver is None:
+            return None
+        return eqx.filter(self._full_solver_init(y, mesh), eqx.is_array)
+
+    def _full_solver_init(self, y, mesh):
+        f_struct = jax.ShapeDtypeStruct((), y.dtype)
+        return self.solver.init(self._objective, y, mesh, {}, f_struct, None, frozenset())
+
+    def _body(self, c):
+        mesh, k = c["mesh"], c["k"]
+        old = mesh.points
+        if self.solver is None:
+            mesh, alpha = self._fixed_point_update(mesh)
+            y, state = mesh.points, None
+        else:
+            static = eqx.partition(self._full_solver_init(c["y"], mesh), eqx.is_array)[1]
+            full = eqx.combine(c["state"], static)
+            y, full, _ = self.solver.step(self._objective, c["y"], mesh, {}, full, frozenset())
+            state = eqx.filter(full, eqx.is_array)
+            mesh = _with_points(mesh, project_points(mesh, y, old))
+            alpha = jnp.asarray(1.0, old.dtype)
+        moved = jnp.max(jnp.abs(mesh.points - old)) > 0
+        mesh, n_flips = self._flip(mesh, k)
+        reset = jnp.asarray(False)
+        if self.solver is not None and self.memory == "reset":
+            reset = n_flips > 0
+            state = jax.lax.cond(reset, lambda: self._solver_init(y, mesh), lambda: state)
+        e, gn = self._grad_norm(mesh)
+        disp = jnp.linalg.norm(mesh.points - old, axis=-1) / local_spacing(mesh)
+        max_disp = jnp.max(disp)
+        finite = jnp.isfinite(e)
+        rel = jnp.abs(c["energy"] - e) / jnp.maximum(jnp.abs(e), 1e-300)
+        converged = moved & ((rel <= self.rtol) | (max_disp <= self.xtol)) | (gn <= self.gtol)
+        stuck = jnp.where(moved | (n_flips > 0), 0, c["stuck"] + 1)
+        stalled = stuck >= (1 if self.solver is None else 20)
+        k1 = k + 1
+        hist = c["hist"]
+        vals = dict(
+            energy=e,
+            grad_norm=gn,
+            max_displacement=max_disp,
+            flips=n_flips.astype(e.dtype),
+            min_angle_deg=min_angle(mesh, degrees=True),
+            n_inverted=count_inverted(mesh).astype(e.dtype),
+            step_size=alpha,
+            reset=reset.astype(e.dtype),
+        )
+        hist = {key: hist[key].at[k1].set(vals[key]) for key in HISTORY_KEYS}
+        result = jnp.where(
+            ~finite,
+            Result.NONFINITE,
+            jnp.where(
+                converged,
+                Result.SUCCESSFUL,
+                jnp.where(stalled, Result.STALLED, Result.MAX_STEPS_REACHED),
+            ),
+        ).astype(jnp.int32)
+        done = ~finite | converged | stalled | (k1 >= self.max_steps)
+        # keep the last finite mesh
+        mesh = jax.tree.map(lambda a, b: jnp.where(finite, a, b), mesh, c["mesh"])
+        return dict(
+            mesh=mesh,
+            y=jnp.where(finite, y, c["y"]),
+            state=state,
+            k=k1,
+            done=done,
+            result=result,
+            energy=jnp.where(finite, e, c["energy"]),
+            stuck=stuck,
+            hist=hist,
+        )
+
+    def run(self, carry, stop_at):
+        """Iterate until done or `k == stop_at` (a traced int: one compilation serves all
+        chunks)."""
+        return jax.lax.while_loop(
+            lambda c: ~c["done"] & (c["k"] < stop_at), lambda c: self._body(c), carry
+        )
+
+    def solve(self, mesh: Mesh):
+        """`init` then `run` to the end: `(mesh, result, n_steps, history arrays)`."""
+        c = self.run(self.init(mesh), self.max_steps)
+        return c["mesh"], c["result"], c["k"], c["hist"]
+
+
+def _with_points(mesh, p):
+    return eqx.tree_at(lambda m: m.points, mesh, p)
+
+
+@eqx.filter_jit
+def _jit_init(opt, mesh):
+    return opt.init(mesh)
+
+
+@eqx.filter_jit
+def _jit_run(opt, carry, stop_at):
+    return opt.run(carry, stop_at)
+
+
+def make_optimizer(
+    mesh: Mesh,
+    energy="odt",
+    method: str | None = None,
+    *,
+    max_steps: int = 200,
+    rho=None,
+    u=None,
+    domain: Polygon | None = None,
+    flip: str = "every",
+    flip_every: int = 1,
+    fix_boundary: bool = False,
+    memory: str = "reset",
+    safety: float = 0.9,
+    rtol: float = 1e-10,
+    gtol: float = 0.0,
+    xtol: float = 0.0,
+    max_degree: int = 16,
+    degree: int = 6,
+    capacity: int | None = None,
+) -> Optimizer:
+    """Validate the arguments of `optimize` and build the `Optimizer` (see `optimize`)."""
+    if isinstance(energy, str):
+        if energy == "odt":
+            energy = ODTEnergy(u=u, rho=rho, degree=degree)
+        elif energy == "cvt":
+            convex = domain is not None and domain.is_convex
+            energy = CVTEnergy(
+                rho=rho,
+                domain=domain if convex else None,
+                max_degree=max_degree,
+                degree=min(degree, 4) if rho is None else degree,
+            )
+            if u is not None:
+                raise ValueError("`u` is an ODT parameter; the CVT energy takes no `u`.")
+        else:
+            raise ValueError(f"`energy` must be 'odt', 'cvt' or an AbstractEnergy, got {energy!r}.")
+    elif not isinstance(energy, AbstractEnergy):
+        raise ValueError(
+            f"`energy` must be 'odt', 'cvt' or an AbstractEnergy, got {type(energy).__name__}."
+        )
+    if method is None:
+        method = "odt-fixed-point" if isinstance(energy, ODTEnergy) else "cvt-lloyd"
+    if method not in METHODS:
+        raise ValueError(f"`method` must be one of {METHODS}, got {method!r}.")
+    if method == "odt-fixed-point" and not isinstance(energy, ODTEnergy):
+        raise ValueError("`method` 'odt-fixed-point' needs the ODT energy.")
+    if method == "cvt-lloyd" and not isinstance(energy, CVTEnergy):
+        raise ValueError("`method` 'cvt-lloyd' needs the CVT energy.")
+    if flip not in FLIP_SCHEDULES:
+        raise ValueError(f"`flip` must be one of {FLIP_SCHEDULES}, got {flip!r}.")
+    if memory not in ("reset", "keep"):
+        raise ValueError(f"`memory` must be 'reset' or 'keep', got {memory!r}.")
+    for name, val in (("rtol", rtol), ("gtol", gtol), ("xtol", xtol)):
+        if not isinstance(val, int | float) or val < 0 or not np.isfinite(val):
+            raise ValueError(f"`{name}` must be a finite number >= 0, got {val!r}.")
+    if rtol <= 0 and gtol <= 0 and xtol <= 0:
+        raise ValueError("at least one of `rtol`, `gtol`, `xtol` must be > 0.")
+    if not isinstance(max_steps, int) or max_steps < 1:
+        raise ValueError(f"`max_steps` must be a positive integer, got {max_steps!r}.")
+    if not isinstance(flip_every, int) or flip_every < 1:
+        raise ValueError(f"`flip_every` must be a positive integer, got {flip_every!r}.")
+    if not 0 < safety < 1:
+        raise ValueError(f"`safety` must be in (0, 1), got {safety!r}.")
+    if domain is not None:
+        # re-tag against the domain: raises when the mesh does not match it
+        Mesh.from_arrays(np.asarray(mesh.points), np.asarray(mesh.triangles), domain=domain)
+    energy.validate(mesh)
+    lift = energy.u if isinstance(energy, ODTEnergy) else SquaredNorm()
+    solver = None if method in FIXED_POINT_METHODS else _make_solver(method)
+    return Optimizer(
+        energy=energy,
+        lift=lift,
+        solver=solver,
+        method=method,
+        max_steps=max_steps,
+        flip=flip,
+        flip_every=flip_every,
+        fix_boundary=fix_boundary,
+        memory=memory,
+        capacity=default_capacity(mesh.n_triangles) if capacity is None else capacity,
+        safety=safety,
+        rtol=rtol,
+        gtol=gtol,
+        xtol=xtol,
+        flip_rtol=DEFAULT_RTOL,
+    )
+
+
+def optimize(
+    mesh: Mesh,
+    energy="odt",
+    method: str | None = None,
+    *,
+    max_steps: int = 200,
+    rho=None,
+    u=None,
+    domain: Polygon | None = None,
+    chunk: int | None = None,
+    progress: Callable[[int, float], None] | None = None,
+    **options,
+) -> Solution:
+    """Optimise the vertex positions and the connectivity of `mesh` for an energy.
+
+    **Arguments:**
+
+    - `mesh`: the starting `Mesh` (valid, boundary tagged).
+    - `energy`: `"odt"`, `"cvt"` or an `AbstractEnergy`. `"cvt"` clips cells to `domain`
+      when it is convex and uses the interior-cells variant otherwise.
+    - `method`: `"odt-fixed-point"` (default for ODT), `"cvt-lloyd"` (default for CVT),
+      `"lbfgs"`, `"bfgs"`, `"nonlinear-cg"` or `"gradient-descent"` (optimistix
+      minimisers stepped through `init`/`step`).
+    - `max_steps`: iteration cap.
+    - `rho`, `u`: density and convex function of the energy when it is given by name.
+    - `domain`: the `Polygon`; the mesh's boundary must lie on it.
+    - `chunk`: iterations per compiled call (progress granularity; default all).
+    - `progress`: optional callback `progress(n_steps, energy)` after each chunk.
+    - `options`: `flip` (`"every"`, `"interval"`, `"violation"`, `"never"`),
+      `flip_every`, `fix_boundary`, `memory` (`"reset"`/`"keep"`), `safety` (fraction of
+      the largest non-inverting step), `rtol` (relative energy change), `gtol`
+      (max-norm of the projected gradient), `xtol` (max displacement / local edge
+      length), `max_degree`, `degree`, `capacity`.
+
+    **Returns:** a `Solution`.
+    """
+    opt = make_optimizer(
+        mesh, energy, method, max_steps=max_steps, rho=rho, u=u, domain=domain, **options
+    )
+    if chunk is None:
+        chunk = max_steps
+    if not isinstance(chunk, int) or chunk < 1:
+        raise ValueError(f"`chunk` must be a positive integer, got {chunk!r}.")
+    t0 = time.perf_counter()
+    carry = jax.block_until_ready(_jit_init(opt, mesh))
+    carry = jax.block_until_ready(_jit_run(opt, carry, jnp.int32(min(chunk, max_steps))))
+    compile_and_first = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    if progress is not None:
+        progress(int(carry["k"]), float(carry["energy"]))
+    while not bool(carry["done"]):
+        stop = int(carry["k"]) + chunk
+        carry = jax.block_until_ready(_jit_run(opt, carry, jnp.int32(stop)))
+        if progress is not None:
+            progress(int(carry["k"]), float(carry["energy"]))
+    wall = compile_and_first + (time.perf_counter() - t1)
+    n = int(carry["k"])
+    hist = {k: np.asarray(v[: n + 1]) for k, v in carry["hist"].items()}
+    return Solution(
+        mesh=carry["mesh"],
+        result=int(carry["result"]),
+        n_steps=n,
+        history=hist,
+        wall_time_s=wall,
+        compile_time_s=compile_and_first,
+    )
