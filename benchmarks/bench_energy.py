@@ -99,7 +99,9 @@ def main():
         for m in args.methods:
             out = subprocess.run(
                 [sys.executable, __file__, "--one", m, str(n), "--repeats", str(args.repeats)],
-                capture_output=True, text=True, check=True,
+                capture_output=True,
+                text=True,
+                check=True,
             )
             row = json.loads(out.stdout.strip().splitlines()[-1])
             print(json.dumps(row), flush=True)
@@ -107,7 +109,9 @@ def main():
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, "energy.json")
     with open(path + ".tmp", "w") as f:
-        json.dump({"machine": platform.platform(), "cpus": os.cpu_count(), "rows": rows}, f, indent=2)
+        json.dump(
+            {"machine": platform.platform(), "cpus": os.cpu_count(), "rows": rows}, f, indent=2
+        )
     os.replace(path + ".tmp", path)
     ref = {r["n_points"]: r["median_s"] for r in rows if r["method"] == "numpy-odt"}
     print("| method | N | T | value+grad (ms) | vs NumPy ODT | first call (s) | peak RSS (MiB) |")

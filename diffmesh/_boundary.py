@@ -33,7 +33,7 @@ def constrain_displacement(mesh: Mesh, d, *, fix_boundary: bool = False):
     return jnp.where(interior, d, jnp.where(sliding, tang, 0.0))
 
 
-def project_points(mesh: Mesh, y, p0):
+def project_points(mesh: Mesh, y, p0, *, fix_boundary: bool = False):
     """Map free coordinates `y` to admissible points: fixed vertices at `p0`, sliding
     vertices on their segment line, interior vertices at `y`.
 
@@ -44,7 +44,7 @@ def project_points(mesh: Mesh, y, p0):
     a, t = tangents(mesh)
     on_line = a + jnp.sum((y - a) * t, axis=-1, keepdims=True) * t
     interior = (kind == VertexKind.INTERIOR)[:, None]
-    sliding = (kind == VertexKind.SLIDING)[:, None]
+    sliding = (kind == VertexKind.SLIDING)[:, None] & (not fix_boundary)
     return jnp.where(interior, y, jnp.where(sliding, on_line, p0))
 
 

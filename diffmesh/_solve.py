@@ -145,7 +145,7 @@ class Optimizer(eqx.Module):
     # -- pieces ------------------------------------------------------------------------
 
     def _objective(self, y, mesh):
-        p = project_points(mesh, y, mesh.points)
+        p = project_points(mesh, y, mesh.points, fix_boundary=self.fix_boundary)
         e = self.energy(p, mesh)
         bad = count_inverted(_with_points(mesh, p)) > 0
         return jnp.where(bad | ~jnp.isfinite(e), jnp.inf, e), None
@@ -196,7 +196,7 @@ class Optimizer(eqx.Module):
         alpha, e1, _ = jax.lax.while_loop(cond, body, (alpha, self.energy(p + alpha * d, mesh), 0))
         ok = (e1 <= e0 + slack) & jnp.isfinite(e1)
         alpha = jnp.where(ok, alpha, 0.0)
-        new = project_points(mesh, p + alpha * d, p)
+        new = project_points(mesh, p + alpha * d, p, fix_boundary=self.fix_boundary)
         return _with_points(mesh, new), alpha
 
     # -- the loop ----------------------------------------------------------------------
@@ -209,7 +209,7 @@ class Optimizer(eqx.Module):
         hist["energy"] = hist["energy"].at[0].set(e)
         hist["grad_norm"] = hist["grad_norm"].at[0].set(gn)
         hist["min_angle_deg"] = hist["min_angle_deg"].at[0].set(min_angle(mesh, degrees=True))
-        hist["n_inverted"] = hist["n_inverted"].at[0].set(count_inverted(mesh))
+        hist["n_inverted"] = hist["n_inverted"].at[0].set(count_inverted(mesh).astype(dtype))
         state = self._solver_init(mesh.points, mesh)
         return dict(
             mesh=mesh,
@@ -246,7 +246,7 @@ class Optimizer(eqx.Module):
             full = eqx.combine(c["state"], static)
             y, full, _ = self.solver.step(self._objective, c["y"], mesh, {}, full, frozenset())
             state = eqx.filter(full, eqx.is_array)
-            mesh = _with_points(mesh, project_points(mesh, y, old))
+            mesh = _with_points(mesh, project_points(mesh, y, old, fix_boundary=self.fix_boundary))
             alpha = jnp.asarray(1.0, old.dtype)
         moved = jnp.max(jnp.abs(mesh.points - old)) > 0
         mesh, n_flips = self._flip(mesh, k)

@@ -273,7 +273,7 @@ def test_cvt_with_density_gradient(mode):
     g_an = energy.gradient(mesh)
     mask = None if mode == "clipped" else deep_interior(mesh)
     # exact only for exact integrals: the gap is the derivative of the quadrature error
-    assert rel_err(g_ad, g_an, mask) <= 1e-8
+    assert rel_err(g_ad, g_an, mask) <= 1e-10
 
 
 def test_cvt_with_interior_sites_only_in_convex_domain():

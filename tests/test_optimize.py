@@ -1,0 +1,217 @@
+"""The optimisation loop: validity at every iteration, convergence, boundary handling,
+function-dependent flips, result codes, compilation and batching."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffmesh as dm
+from diffmesh import VertexKind as K
+
+
+def on_boundary_ok(sol, start, domain):
+    kind = np.asarray(start.vertex_kind)
+    p0, p1 = np.asarray(start.points), np.asarray(sol.mesh.points)
+    fixed = (kind == K.CORNER) | (kind == K.FIXED)
+    assert np.array_equal(p0[fixed], p1[fixed])  # corners unmoved, bit for bit
+    segs = np.asarray(domain.segments())
+    from diffmesh._mesh import point_segment_distance
+
+    sl = kind == K.SLIDING
+    assert point_segment_distance(p1[sl], segs).min(axis=1).max() < 1e-12
+    centroids = p1[np.asarray(sol.mesh.triangles)].mean(axis=1)
+    assert domain.contains(centroids).all()
+    assert float(np.sum(np.asarray(dm.triangle_areas(sol.mesh)))) == pytest.approx(
+        domain.area, rel=1e-12
+    )
+
+
+def valid_history(sol):
+    h = sol.history
+    assert (h["n_inverted"] == 0).all()  # zero inverted triangles at every iteration
+    assert int(dm.count_inverted(sol.mesh)) == 0
+    assert dm.check_mesh(sol.mesh) == []
+    assert np.isfinite(h["energy"]).all()
+
+
+@pytest.fixture(scope="module")
+def square_mesh():
+    return dm.initial_mesh(dm.unit_square(), 300, kind="random", seed=0)
+
+
+@pytest.mark.parametrize(
+    "energy, method, rtol",
+    [
+        ("odt", "odt-fixed-point", 1e-6),
+        ("odt", "lbfgs", 1e-9),
+        ("cvt", "cvt-lloyd", 2e-5),
+        ("cvt", "lbfgs", 1e-9),
+    ],
+)
+def test_unit_square_converges_valid_and_delaunay(square_mesh, energy, method, rtol):
+    domain = dm.unit_square()
+    sol = dm.optimize(square_mesh, energy, method, max_steps=600, domain=domain, rtol=rtol)
+    assert sol.result == dm.Result.SUCCESSFUL, sol.result_name
+    valid_history(sol)
+    on_boundary_ok(sol, square_mesh, domain)
+    assert int(dm.count_illegal(sol.mesh)) == 0  # final mesh Delaunay
+    h = sol.history
+    assert h["energy"][-1] < 0.7 * h["energy"][0]
+    assert h["min_angle_deg"][-1] > 20 > h["min_angle_deg"][0]
+    if method in ("odt-fixed-point", "cvt-lloyd"):
+        # monotone non-increasing for the fixed-point methods (flips included)
+        assert (np.diff(h["energy"]) <= 1e-13 * h["energy"][0]).all()
+
+
+def test_lbfgs_reaches_lloyd_energy_in_fewer_iterations(square_mesh):
+    domain = dm.unit_square()
+    lloyd = dm.optimize(square_mesh, "cvt", "cvt-lloyd", max_steps=400, domain=domain, rtol=1e-7)
+    lbfgs = dm.optimize(square_mesh, "cvt", "lbfgs", max_steps=600, domain=domain, rtol=1e-10)
+    target = lloyd.history["energy"][-1]
+    reach = np.flatnonzero(lbfgs.history["energy"] <= target * (1 + 1e-9))
+    assert reach.size > 0
+    assert reach[0] < lloyd.n_steps
+
+
+@pytest.mark.parametrize("domain_fn", [dm.l_shape, dm.square_with_hole], ids=["L", "hole"])
+@pytest.mark.parametrize("energy", ["odt", "cvt"])
+def test_nonconvex_domains(domain_fn, energy):
+    domain = domain_fn()
+    mesh = dm.initial_mesh(domain, 300, kind="random", seed=1)
+    sol = dm.optimize(mesh, energy, max_steps=150, domain=domain, rtol=1e-6)
+    assert sol.result in (dm.Result.SUCCESSFUL, dm.Result.MAX_STEPS_REACHED)
+    valid_history(sol)
+    on_boundary_ok(sol, mesh, domain)
+    assert int(dm.count_illegal(sol.mesh)) == 0  # constrained Delaunay
+    assert sol.history["min_angle_deg"][-1] > 3 * sol.history["min_angle_deg"][0]
+
+
+def test_density_concentrates_vertices_like_rho_to_the_half():
+    # rho = 1 on the left half, 16 on the right: CVT point density ~ rho^{1/2} (ratio 4)
+    rho = dm.TanhFront(normal=(1.0, 0.0), offset=0.5, width=0.02, low=1.0, high=16.0)
+    domain = dm.unit_square()
+    mesh = dm.initial_mesh(domain, 400, kind="jittered", seed=2)
+    sol = dm.optimize(mesh, "cvt", max_steps=200, domain=domain, rho=rho, rtol=1e-7, degree=6)
+    valid_history(sol)
+    x = np.asarray(sol.mesh.points)[:, 0]
+    inner = np.asarray(sol.mesh.vertex_kind) == K.INTERIOR
+    left = np.sum(inner & (x > 0.05) & (x < 0.4))
+    right = np.sum(inner & (x > 0.6) & (x < 0.95))
+    ratio = right / left
+    # asymptotically rho^{1/2} = 4; a 400-vertex mesh after 200 Lloyd steps is far from
+    # that limit (measured 2.2): assert the concentration, not the limit
+    assert 1.8 < ratio < 4.5, ratio
+
+
+def test_general_u_connectivity_is_dt_f():
+    u = dm.ExpSquaredNorm(10.0)
+    domain = dm.rectangle(-5.0, -5.0, 5.0, 5.0)
+    mesh = dm.initial_mesh(domain, 300, kind="random", seed=3)
+    sol = dm.optimize(mesh, "odt", u=u, max_steps=300, domain=domain, rtol=1e-6)
+    assert sol.result == dm.Result.SUCCESSFUL, sol.result_name
+    valid_history(sol)
+    assert int(dm.count_illegal(sol.mesh, u)) == 0
+    # flips for u never raise the ODT energy (seed 002 Theorem 2.6)
+    e = dm.ODTEnergy(u=u)
+    moved = sol.mesh.with_points(np.asarray(mesh.points))
+    before = float(e.value(moved))
+    after = float(e.value(dm.flip_to_delaunay(moved, u)[0]))
+    assert after <= before * (1 + 1e-12)
+
+
+def test_flips_never_raise_odt_energy():
+    rng = np.random.default_rng(5)
+    pts = rng.random((150, 2))
+    dt = dm.delaunay(pts)
+    from helpers import scramble
+
+    for seed in range(3):
+        bad = dm.Mesh.from_arrays(pts, scramble(dt, 200, seed))
+        out, n = dm.flip_to_delaunay(bad)
+        assert int(n) > 0
+        assert float(dm.ODTEnergy().value(out)) < float(dm.ODTEnergy().value(bad))
+
+
+def test_fix_boundary_keeps_every_boundary_vertex(square_mesh):
+    sol = dm.optimize(
+        square_mesh, "odt", "lbfgs", max_steps=30, domain=dm.unit_square(), fix_boundary=True
+    )
+    b = np.asarray(square_mesh.vertex_kind) != K.INTERIOR
+    assert np.array_equal(np.asarray(sol.mesh.points)[b], np.asarray(square_mesh.points)[b])
+
+
+def test_memory_policy_is_recorded(square_mesh):
+    reset = dm.optimize(square_mesh, "odt", "lbfgs", max_steps=40, domain=dm.unit_square())
+    keep = dm.optimize(
+        square_mesh, "odt", "lbfgs", max_steps=40, domain=dm.unit_square(), memory="keep"
+    )
+    assert reset.history["reset"].sum() > 0
+    assert keep.history["reset"].sum() == 0
+    assert np.array_equal(reset.history["reset"] > 0, reset.history["flips"] > 0)
+    valid_history(keep)
+
+
+def test_max_steps_result_and_history_shape(square_mesh):
+    sol = dm.optimize(square_mesh, "odt", max_steps=3, rtol=1e-15)
+    assert sol.result == dm.Result.MAX_STEPS_REACHED and sol.n_steps == 3
+    assert all(len(v) == 4 for v in sol.history.values())
+    assert set(sol.history) == set(dm._solve.HISTORY_KEYS)
+
+
+def test_chunks_compile_once_and_match_one_call(square_mesh):
+    opt = dm.make_optimizer(square_mesh, "odt", max_steps=12)
+
+    @eqx.filter_jit
+    @eqx.debug.assert_max_traces(max_traces=1)
+    def run(opt, carry, stop):
+        return opt.run(carry, stop)
+
+    carry = opt.init(square_mesh)
+    for stop in (3, 6, 9, 12):  # connectivity changes between chunks; no retrace
+        carry = run(opt, carry, jnp.int32(stop))
+    whole = dm.optimize(square_mesh, "odt", max_steps=12)
+    assert np.array_equal(np.asarray(carry["mesh"].triangles), np.asarray(whole.mesh.triangles))
+    assert np.allclose(
+        np.asarray(carry["mesh"].points), np.asarray(whole.mesh.points), rtol=0, atol=1e-15
+    )
+    seen = []
+    dm.optimize(square_mesh, "odt", max_steps=12, chunk=4, progress=lambda k, e: seen.append(k))
+    assert seen == [4, 8, 12]
+
+
+def test_vmap_over_meshes_equals_loop():
+    meshes = [dm.initial_mesh(dm.unit_square(), 120, kind="jittered", seed=s) for s in range(3)]
+    opt = dm.make_optimizer(meshes[0], "odt", max_steps=15)
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *meshes)
+    solve = eqx.filter_jit(lambda m: opt.solve(m))
+    bm, bres, bk, _ = eqx.filter_jit(lambda b: jax.vmap(lambda m: opt.solve(m))(b))(batch)
+    for i, m in enumerate(meshes):
+        om, ores, ok, _ = solve(m)
+        assert int(bres[i]) == int(ores) and int(bk[i]) == int(ok)
+        assert np.array_equal(np.asarray(bm.triangles[i]), np.asarray(om.triangles))
+        assert np.allclose(np.asarray(bm.points[i]), np.asarray(om.points), rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"method": "newton-raphson"}, "method"),
+        ({"energy": "dirichlet"}, "energy"),
+        ({"energy": "odt", "method": "cvt-lloyd"}, "cvt-lloyd"),
+        ({"energy": "cvt", "method": "odt-fixed-point"}, "odt-fixed-point"),
+        ({"rtol": 0.0}, "at least one"),
+        ({"rtol": -1.0}, "rtol"),
+        ({"gtol": float("nan")}, "gtol"),
+        ({"max_steps": 0}, "max_steps"),
+        ({"flip": "sometimes"}, "flip"),
+        ({"memory": "forget"}, "memory"),
+        ({"safety": 1.5}, "safety"),
+        ({"domain": dm.rectangle(0.0, 0.0, 2.0, 1.0)}, "domain"),
+    ],
+)
+def test_bad_arguments(square_mesh, kwargs, match):
+    kwargs = {"energy": "odt", **kwargs}
+    with pytest.raises((ValueError, TypeError), match=match):
+        dm.optimize(square_mesh, **kwargs)
