@@ -66,6 +66,7 @@ from ._geometry import (
     signed_areas as signed_areas,
 )
 from ._hull import convex_hull as convex_hull
+from ._implicit import jaxopt_minimize as jaxopt_minimize, optimized_points as optimized_points
 from ._initial import boundary_points as boundary_points, initial_mesh as initial_mesh
 from ._mesh import Mesh as Mesh, VertexKind as VertexKind, check_mesh as check_mesh
 from ._metrics import (

@@ -215,3 +215,67 @@ def test_bad_arguments(square_mesh, kwargs, match):
     kwargs = {"energy": "odt", **kwargs}
     with pytest.raises((ValueError, TypeError), match=match):
         dm.optimize(square_mesh, **kwargs)
+
+
+def test_implicit_gradient_of_optimized_points_matches_rerun_differences():
+    mesh0 = dm.initial_mesh(dm.unit_square(), 60, kind="jittered", seed=0)
+
+    def rho(a):
+        return dm.GaussianBumps([[0.4, 0.6]], [0.25], [a])
+
+    def rerun(a, start, flip):
+        return dm.optimize(
+            start,
+            "odt",
+            "lbfgs",
+            rho=rho(a),
+            max_steps=400,
+            rtol=1e-16,
+            gtol=1e-14,
+            fix_boundary=True,
+            flip=flip,
+        ).mesh.points
+
+    a0 = 3.0
+    final = dm.optimize(
+        mesh0,
+        "odt",
+        "lbfgs",
+        rho=rho(a0),
+        max_steps=400,
+        rtol=1e-16,
+        gtol=1e-14,
+        fix_boundary=True,
+    ).mesh
+    jac = jax.jacrev(lambda a: dm.optimized_points(final, dm.ODTEnergy(rho=rho(a))))(a0)
+    i, j = np.unravel_index(np.argmax(np.abs(np.asarray(jac))), jac.shape)
+    d_implicit = float(jac[i, j])
+    assert abs(d_implicit) > 1e-3
+    h = 1e-2
+    # finite differences of re-running the whole optimisation at the final connectivity
+    d_rerun = float(rerun(a0 + h, final, "never")[i, j] - rerun(a0 - h, final, "never")[i, j]) / (
+        2 * h
+    )
+    assert d_implicit == pytest.approx(d_rerun, rel=3e-2)
+    # and of re-solving with the same minimiser (no implicit differentiation involved)
+    solve = lambda a: float(dm.optimized_points(final, dm.ODTEnergy(rho=rho(a)))[i, j])
+    assert d_implicit == pytest.approx((solve(a0 + h) - solve(a0 - h)) / (2 * h), rel=3e-2)
+
+
+def test_jaxopt_lbfgs_cross_check():
+    mesh = dm.initial_mesh(dm.unit_square(), 80, kind="jittered", seed=4)
+    rho = dm.GaussianBumps([[0.4, 0.6]], [0.25], [3.0])
+    sol = dm.optimize(
+        mesh,
+        "odt",
+        "lbfgs",
+        rho=rho,
+        max_steps=300,
+        rtol=1e-16,
+        gtol=1e-13,
+        fix_boundary=True,
+        flip="never",
+    )
+    pts, e = dm.jaxopt_minimize(mesh, dm.ODTEnergy(rho=rho))
+    assert float(e) == pytest.approx(float(sol.history["energy"][-1]), rel=1e-10)
+    assert float(jnp.abs(pts - sol.mesh.points).max()) < 1e-6
