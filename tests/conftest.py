@@ -18,3 +18,20 @@ typechecker = beartype(conf=BeartypeConf(is_pep484_tower=True))
 
 with install_import_hook("diffmesh", "conftest.typechecker"):
     import diffmesh  # noqa: F401
+
+
+import gc  # noqa: E402
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_programs():
+    """Drop JAX's compiled programs after each test module.
+
+    The whole suite compiles several thousand programs in one process; keeping them all
+    alive grew the process until XLA's compiler crashed late in the run.
+    """
+    yield
+    jax.clear_caches()
+    gc.collect()

@@ -75,7 +75,7 @@ def test_delaunay_optimality_theorems(n, seed):
         }
 
     vals = jax.jit(jax.vmap(measures))(batch)
-    ref = measures(dt)
+    ref = jax.jit(measures)(dt)
     for name, v in vals.items():
         # seed 000 (max-min angle), seed 002 Thm 2.3 (Q for p = 1, 2, inf),
         # seed 001 Thm 2 (max min-containment radius) and Thm 4 (weighted edge sum)
