@@ -67,19 +67,29 @@ def main():
             (s_fp, r_fp), (s_lb, r_lb) = sols[fixed], sols["lbfgs"]
             target = max(r_fp["final_energy"], r_lb["final_energy"])
             k_fp, k_lb = reach(s_fp.history, target), reach(s_lb.history, target)
-            pair = {"n_points": n, "energy": energy, "target_energy": target,
-                    "iters_fixed_point": k_fp, "iters_lbfgs": k_lb}
+            pair = {
+                "n_points": n,
+                "energy": energy,
+                "target_energy": target,
+                "iters_fixed_point": k_fp,
+                "iters_lbfgs": k_lb,
+            }
             if k_fp and k_lb:
                 pair["time_fixed_point_s"] = k_fp * r_fp["per_iteration_ms_estimate"] / 1e3
                 pair["time_lbfgs_s"] = k_lb * r_lb["per_iteration_ms_estimate"] / 1e3
-                pair["time_ratio_fixed_over_lbfgs"] = pair["time_fixed_point_s"] / pair["time_lbfgs_s"]
+                pair["time_ratio_fixed_over_lbfgs"] = (
+                    pair["time_fixed_point_s"] / pair["time_lbfgs_s"]
+                )
             print(json.dumps(pair), flush=True)
             pairs.append(pair)
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, "optimize.json")
     with open(path + ".tmp", "w") as f:
-        json.dump({"machine": platform.platform(), "cpus": os.cpu_count(), "runs": rows,
-                   "pairs": pairs}, f, indent=2)
+        json.dump(
+            {"machine": platform.platform(), "cpus": os.cpu_count(), "runs": rows, "pairs": pairs},
+            f,
+            indent=2,
+        )
     os.replace(path + ".tmp", path)
 
 

@@ -43,7 +43,8 @@ def main(argv=None) -> int:
         print(f"  {key:>18}: {before[key]:10.4f} -> {after[key]:10.4f}")
     if args.out:
         print(f"wrote {dm.write_mesh(args.out, sol.mesh)}")
-    return 0 if sol.result in (dm.Result.SUCCESSFUL, dm.Result.MAX_STEPS_REACHED) else 1
+    # a stalled run still returns its last valid mesh; only a non-finite energy fails
+    return 1 if sol.result == dm.Result.NONFINITE else 0
 
 
 if __name__ == "__main__":

@@ -49,8 +49,14 @@ def project_points(mesh: Mesh, y, p0, *, fix_boundary: bool = False):
 
 
 def max_feasible_step(points, triangles, d) -> Float[Array, ""]:
-    """Largest $\\alpha$ such that $P + s\\,d$ keeps every triangle positively oriented
-    for all $s \\in [0, \\alpha)$ (may be `inf`).
+    """Largest $\alpha$ keeping every triangle positively oriented (see
+    `feasible_steps`)."""
+    return jnp.min(feasible_steps(points, triangles, d))
+
+
+def feasible_steps(points, triangles, d) -> Float[Array, " n_triangles"]:
+    """Per triangle, the largest $\\alpha$ such that $P + s\\,d$ keeps it positively
+    oriented for all $s \\in [0, \\alpha)$ (may be `inf`).
 
     Per triangle the doubled area along the step is the quadratic
     $A(s) = A_0 + b\\,s + c\\,s^2$ with $A_0 = e_1\\times e_2$,
@@ -79,7 +85,7 @@ def max_feasible_step(points, triangles, d) -> Float[Array, ""]:
     lin = jnp.where((c == 0) & (b < 0), -a0 / jnp.where(b == 0, 1.0, b), inf)
     roots = jnp.stack([r1, r2, lin], axis=-1)
     roots = jnp.where(roots > 0, roots, inf)
-    return jnp.min(roots)
+    return jnp.min(roots, axis=-1)
 
 
 def local_spacing(mesh: Mesh) -> Float[Array, " n_points"]:

@@ -35,6 +35,7 @@ import optimistix as optx
 
 from ._boundary import (
     constrain_displacement,
+    feasible_steps,
     local_spacing,
     max_feasible_step,
     project_points,
@@ -43,6 +44,7 @@ from ._domain import Polygon
 from ._energy._base import AbstractEnergy, CVTEnergy, ODTEnergy
 from ._flip import DEFAULT_RTOL, _count_illegal, _flip_loop, default_capacity
 from ._functions import AbstractConvexFunction, SquaredNorm
+from ._geometry import signed_areas
 from ._mesh import Mesh
 from ._metrics import count_inverted, min_angle
 
@@ -179,9 +181,42 @@ class Optimizer(eqx.Module):
         d = constrain_displacement(
             mesh, self.energy.update(mesh) - p, fix_boundary=self.fix_boundary
         )
-        amax = max_feasible_step(p, mesh.triangles, d)
-        alpha = jnp.minimum(1.0, self.safety * amax)
         e0 = self.energy(p, mesh)
+        new, alpha, ok = self._limited_descent(mesh, d, e0)
+
+        def fallback(_):
+            # The closed-form update is not always a descent direction (boundary
+            # treatment, simultaneous moves); the diagonally preconditioned gradient
+            # -g_i / (2 sum|tau| / 3) (the per-vertex Newton step of the ODT energy) is.
+            g = jax.grad(self.energy)(p, mesh)
+            area = jnp.abs(signed_areas(p, mesh.triangles))
+            w = (
+                jnp.zeros(p.shape[0], p.dtype)
+                .at[mesh.triangles.reshape(-1)]
+                .add(jnp.repeat(area, 3))
+            )
+            dg = -g / (2.0 * jnp.maximum(w, 1e-300) / 3.0)[:, None]
+            # interior vertices only: on the boundary the ODT gradient favours
+            # collapsing boundary triangles (their area leaves the energy)
+            dg = constrain_displacement(mesh, dg, fix_boundary=True)
+            return self._limited_descent(mesh, dg, e0)
+
+        new, alpha, ok = jax.lax.cond(ok, lambda _: (new, alpha, ok), fallback, None)
+        return _with_points(mesh, new), alpha
+
+    def _limited_descent(self, mesh, d, e0):
+        """Step along `d`, cut to keep every triangle valid, backtracked until the
+        energy does not increase. Returns `(points, alpha, accepted)`."""
+        p = mesh.points
+        # One vertex heading into a degenerate triangle must not stall all the others:
+        # vertices of triangles that would block a step of 1/2 wait this iteration.
+        tri = mesh.triangles
+        roots = feasible_steps(p, tri, d)
+        blocking = self.safety * roots < 0.5
+        wait = jnp.zeros(p.shape[0], dtype=bool).at[tri.reshape(-1)].max(jnp.repeat(blocking, 3))
+        d = jnp.where(wait[:, None], 0.0, d)
+        amax = max_feasible_step(p, tri, d)
+        alpha = jnp.minimum(1.0, self.safety * amax)
         slack = 1e-14 * jnp.abs(e0)  # rounding: equal energies are not an increase
 
         def cond(c):
@@ -194,10 +229,10 @@ class Optimizer(eqx.Module):
             return a, self.energy(p + a * d, mesh), it + 1
 
         alpha, e1, _ = jax.lax.while_loop(cond, body, (alpha, self.energy(p + alpha * d, mesh), 0))
-        ok = (e1 <= e0 + slack) & jnp.isfinite(e1)
+        ok = (e1 <= e0 + slack) & jnp.isfinite(e1) & (alpha >= 1e-6)
         alpha = jnp.where(ok, alpha, 0.0)
         new = project_points(mesh, p + alpha * d, p, fix_boundary=self.fix_boundary)
-        return _with_points(mesh, new), alpha
+        return new, alpha, ok
 
     # -- the loop ----------------------------------------------------------------------
 
@@ -261,6 +296,10 @@ class Optimizer(eqx.Module):
         rel = jnp.abs(c["energy"] - e) / jnp.maximum(jnp.abs(e), 1e-300)
         converged = moved & ((rel <= self.rtol) | (max_disp <= self.xtol)) | (gn <= self.gtol)
         stuck = jnp.where(moved | (n_flips > 0), 0, c["stuck"] + 1)
+        # a fixed-point step cut below 1e-6 by the validity limit makes no real progress
+        tiny = (self.solver is None) & (alpha < 1e-6) & (n_flips == 0)
+        stuck = jnp.where(tiny, c["stuck"] + 1, stuck)
+        converged = converged & ~tiny
         stalled = stuck >= (1 if self.solver is None else 20)
         k1 = k + 1
         hist = c["hist"]

@@ -97,7 +97,8 @@ class ODTEnergy(AbstractEnergy):
 
     def update(self, mesh):
         rho = None if isinstance(self.rho, Uniform) else self.rho
-        return odt_update(mesh.points, mesh.triangles, self.u, rho)
+        at_boundary = jnp.any(mesh.neighbors < 0, axis=1)
+        return odt_update(mesh.points, mesh.triangles, self.u, rho, boundary_triangles=at_boundary)
 
     def validate(self, mesh):
         super().validate(mesh)

@@ -121,6 +121,7 @@ def odt_update(
     rho: AbstractDensity | None = None,
     *,
     newton_steps: int = 8,
+    boundary_triangles=None,
 ) -> Float[Array, "n_points 2"]:
     """The closed-form ODT vertex update $p_i^*$ for fixed connectivity, for every vertex.
 
@@ -135,6 +136,12 @@ def odt_update(
     (\\tilde u_j + \\tilde u_k) / \\sum \\bar\\rho_\\tau|\\tau|$ with
     $\\tilde u = D_u(\\cdot, p_i)$ (``002_37b963742fc69a97.txt`` (1.3)), exactly for a
     quadratic form and by `newton_steps` Newton steps otherwise.
+
+    `boundary_triangles` (optional `(n_triangles,)` bool, e.g. the triangles with a
+    boundary edge): for these, a circumcenter outside the triangle is replaced by the
+    centroid. Without it, the circumcenter of an obtuse boundary triangle lies outside
+    $\\Omega$ and pulls the interior vertex onto the boundary, where the triangle
+    degenerates (the usual boundary treatment of ODT smoothing, cf. Alliez et al. 2005).
 
     **Returns:** the updated positions of *all* vertices (callers keep the ones that must
     not move); a vertex in no triangle keeps its position.
@@ -152,6 +159,9 @@ def odt_update(
     safe = jnp.where(denom > 0, denom, 1.0)
     if isinstance(u, SquaredNorm):
         cc = circumcenters(pts, tri)
+        if boundary_triangles is not None:
+            outside = jnp.any(jnp.cos(_corner_angles(p)) < 0, axis=1)  # obtuse
+            cc = jnp.where((boundary_triangles & outside)[:, None], jnp.mean(p, axis=1), cc)
         num = jnp.zeros_like(pts).at[flat].add(jnp.repeat(weight[:, None] * cc, 3, axis=0))
         return jnp.where((denom > 0)[:, None], num / safe[:, None], pts)
     # general u: right-hand side with the divergence at the moving vertex (local values)
@@ -179,6 +189,13 @@ def odt_update(
 
     new = jax.vmap(newton)(pts, g)
     return jnp.where((denom > 0)[:, None], new, pts)
+
+
+def _corner_angles(p):
+    u = jnp.roll(p, -1, axis=1) - p
+    v = jnp.roll(p, 1, axis=1) - p
+    cross = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+    return jnp.arctan2(jnp.abs(cross), jnp.sum(u * v, axis=-1))
 
 
 def odt_energy_simplices(
