@@ -22,9 +22,18 @@ import diffmesh as dm
 
 
 def run(mesh, energy, method, max_steps, rtol):
-    sol = dm.optimize(mesh, energy, method, max_steps=max_steps, domain=dm.unit_square(), rtol=rtol)
+    first = 5  # the first chunk carries the compilation; later chunks time the iterations
+    sol = dm.optimize(
+        mesh,
+        energy,
+        method,
+        max_steps=max_steps,
+        domain=dm.unit_square(),
+        rtol=rtol,
+        chunk=first,
+    )
     h = sol.history
-    per_step = (sol.wall_time_s - sol.compile_time_s) / max(sol.n_steps - 1, 1)
+    per_step = (sol.wall_time_s - sol.compile_time_s) / max(sol.n_steps - first, 1)
     return sol, {
         "energy": energy,
         "method": method,
