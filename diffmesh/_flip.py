@@ -88,16 +88,23 @@ def default_capacity(n_triangles: int) -> int:
     return int(min(3 * n_triangles, max(1024, n_triangles // 8)))
 
 
+def _candidates(mesh: Mesh, lift: AbstractConvexFunction, rtol):
+    """The edge view and the `(T, 3)` mask of illegal unconstrained interior edges, each
+    edge counted once (by its lower-index triangle)."""
+    view = _edge_view(mesh.triangles, mesh.neighbors)
+    t, s, _, a, b, c, d = view
+    pts = mesh.points
+    owner = (s >= 0) & (t < s) & ~mesh.constrained
+    return view, owner & is_illegal(pts[a], pts[b], pts[c], pts[d], lift, rtol)
+
+
 def _flip_pass(mesh: Mesh, lift: AbstractConvexFunction, rtol, pass_index, capacity: int):
     tri = mesh.triangles
     nbr = mesh.neighbors
     con = mesh.constrained
-    pts = mesh.points
     T = tri.shape[0]
-    t, s, j, a, b, c, d = _edge_view(tri, nbr)
-    owner = (s >= 0) & (t < s) & ~con
-    illegal = is_illegal(pts[a], pts[b], pts[c], pts[d], lift, rtol)
-    cand = (owner & illegal).reshape(-1)
+    (t, s, j, a, b, c, d), cand = _candidates(mesh, lift, rtol)
+    cand = cand.reshape(-1)
 
     # Compact the candidates into a fixed-capacity buffer, so that the flip itself costs
     # O(capacity) instead of O(T). Candidates beyond the capacity wait for a later pass.
@@ -211,10 +218,8 @@ def count_illegal(mesh: Mesh, lift=None, *, rtol: float = DEFAULT_RTOL) -> Int[A
 
 @eqx.filter_jit
 def _count_illegal(mesh, lift, rtol):
-    t, s, _, a, b, c, d = _edge_view(mesh.triangles, mesh.neighbors)
-    pts = mesh.points
-    owner = (s >= 0) & (t < s) & ~mesh.constrained
-    return jnp.sum(owner & is_illegal(pts[a], pts[b], pts[c], pts[d], lift, rtol), dtype=jnp.int32)
+    _, cand = _candidates(mesh, lift, rtol)
+    return jnp.sum(cand, dtype=jnp.int32)
 
 
 def flip_pass(

@@ -36,12 +36,16 @@ def edge_lengths(mesh: Mesh) -> Float[Array, "n_triangles 3"]:
 
 def angles(mesh: Mesh, *, degrees: bool = False) -> Float[Array, "n_triangles 3"]:
     """Interior angle at each corner, by $\\operatorname{atan2}(|u\\times v|, u\\cdot v)$."""
-    p = mesh.points[mesh.triangles]
+    ang = corner_angles(mesh.points[mesh.triangles])
+    return jnp.degrees(ang) if degrees else ang
+
+
+def corner_angles(p: Float[Array, "n_triangles 3 2"]) -> Float[Array, "n_triangles 3"]:
+    """Interior angles (radians) of triangles given by their corner coordinates."""
     u = jnp.roll(p, -1, axis=1) - p
     v = jnp.roll(p, 1, axis=1) - p
     cross = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
-    ang = jnp.arctan2(jnp.abs(cross), jnp.sum(u * v, axis=-1))
-    return jnp.degrees(ang) if degrees else ang
+    return jnp.arctan2(jnp.abs(cross), jnp.sum(u * v, axis=-1))
 
 
 def min_angle(mesh: Mesh, *, degrees: bool = False) -> Float[Array, ""]:

@@ -176,12 +176,12 @@ class Optimizer(eqx.Module):
             due = _count_illegal(mesh, self.lift, rtol) > 0
         return jax.lax.cond(due, do, lambda m: (m, jnp.int32(0)), mesh)
 
-    def _fixed_point_update(self, mesh):
+    def _fixed_point_update(self, mesh, e0):
+        """`e0`: the energy at `mesh`, already computed for the previous iteration."""
         p = mesh.points
         d = constrain_displacement(
             mesh, self.energy.update(mesh) - p, fix_boundary=self.fix_boundary
         )
-        e0 = self.energy(p, mesh)
         new, alpha, ok = self._limited_descent(mesh, d, e0)
 
         def fallback(_):
@@ -274,7 +274,7 @@ class Optimizer(eqx.Module):
         mesh, k = c["mesh"], c["k"]
         old = mesh.points
         if self.solver is None:
-            mesh, alpha = self._fixed_point_update(mesh)
+            mesh, alpha = self._fixed_point_update(mesh, c["energy"])
             y, state = mesh.points, None
         else:
             static = eqx.partition(self._full_solver_init(c["y"], mesh), eqx.is_array)[1]

@@ -9,7 +9,7 @@ from pathlib import Path
 import meshio
 import numpy as np
 
-from ._mesh import Mesh
+from ._mesh import Mesh, VertexKind
 
 
 # Formats whose meshio writers keep point data, so the boundary tags survive a round trip.
@@ -53,12 +53,10 @@ def read_mesh(path: str | os.PathLike, *, domain=None) -> Mesh:
         kind = None
     else:
         kind = m.point_data.get("vertex_kind")
-    mesh = Mesh.from_arrays(pts, triangles, domain=domain)
+    fixed = None
     if kind is not None and domain is None:
-        kind = np.asarray(kind).astype(np.int64).reshape(-1)
-        fixed = np.flatnonzero(kind == 3)
-        if fixed.size:
-            mesh = Mesh.from_arrays(pts, triangles, fixed=fixed)
+        fixed = np.flatnonzero(np.asarray(kind).astype(np.int64).reshape(-1) == VertexKind.FIXED)
+    mesh = Mesh.from_arrays(pts, triangles, domain=domain, fixed=fixed)
     return mesh
 
 

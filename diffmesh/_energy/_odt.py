@@ -14,6 +14,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 from .._density import AbstractDensity, Uniform
 from .._functions import AbstractConvexFunction, QuadraticForm, SquaredNorm
 from .._geometry import circumcenters, signed_areas
+from .._metrics import corner_angles
 from .._quadrature import triangle_quadrature
 
 
@@ -160,7 +161,7 @@ def odt_update(
     if isinstance(u, SquaredNorm):
         cc = circumcenters(pts, tri)
         if boundary_triangles is not None:
-            outside = jnp.any(jnp.cos(_corner_angles(p)) < 0, axis=1)  # obtuse
+            outside = jnp.any(jnp.cos(corner_angles(p)) < 0, axis=1)  # obtuse
             cc = jnp.where((boundary_triangles & outside)[:, None], jnp.mean(p, axis=1), cc)
         num = jnp.zeros_like(pts).at[flat].add(jnp.repeat(weight[:, None] * cc, 3, axis=0))
         return jnp.where((denom > 0)[:, None], num / safe[:, None], pts)
@@ -189,13 +190,6 @@ def odt_update(
 
     new = jax.vmap(newton)(pts, g)
     return jnp.where((denom > 0)[:, None], new, pts)
-
-
-def _corner_angles(p):
-    u = jnp.roll(p, -1, axis=1) - p
-    v = jnp.roll(p, 1, axis=1) - p
-    cross = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
-    return jnp.arctan2(jnp.abs(cross), jnp.sum(u * v, axis=-1))
 
 
 def odt_energy_simplices(
