@@ -11,6 +11,10 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 from . import io as io
+from ._boundary import (
+    constrain_displacement as constrain_displacement,
+    project_points as project_points,
+)
 from ._delaunay import delaunay as delaunay, lower_hull_triangles as lower_hull_triangles
 from ._density import (
     AbstractDensity as AbstractDensity,
@@ -97,6 +101,8 @@ from ._solve import (
 from ._voronoi import (
     VoronoiCells as VoronoiCells,
     cell_moments as cell_moments,
+    default_clip_capacity as default_clip_capacity,
+    fan_moments as fan_moments,
     halfplanes as halfplanes,
     vertex_rings as vertex_rings,
     voronoi_cells as voronoi_cells,

@@ -12,13 +12,20 @@ fixed-point updates are limited by `max_feasible_step` (times a safety factor) a
 backtracked until the energy does not increase; solver steps see an energy of $+\\infty$
 on inverted meshes, so their Armijo line search rejects such trials.
 
-Quasi-Newton memory after a flip: a flip changes the energy function itself (new
-connectivity), so by default (`memory="reset"`) the solver state is re-initialised at the
-current point whenever a pass flipped at least one edge, and the history records it
-(`reset`). `memory="keep"` keeps the curvature pairs and the last function value, which
-were computed for the previous connectivity (flips only lower the ODT energy, so the
-stale value makes the next Armijo test more lenient, not unsafe: inverted trials are still
-rejected).
+Quasi-Newton memory after a flip. The solver's objective is the energy at the Delaunay
+($DT_u$) connectivity of the trial points themselves: each evaluation first flips (on
+stop-gradient points), so it is one function of the points alone, continuous across
+flips (for CVT it is exactly the Voronoi energy, which does not depend on a
+triangulation; for ODT it is $E(P, DT_u(P))$, continuous because the lower hull of the
+lifted points is unique as a function). The curvature pairs therefore stay valid when
+the carried mesh flips, and the default `memory="keep"` keeps them. `memory="reset"`
+re-initialises the solver after every pass that flipped, as a baseline; the history
+records each reset (`reset`). Measured at N = 1e4 (benchmarks/README.md): on CVT,
+L-BFGS with reset restarted as steepest descent at 197 of 400 iterations and ended at
+N E = 0.16578, with keep at 0.16469 (converged at rtol 1e-10 after 791 iterations).
+An earlier design evaluated trials at the carried (possibly non-Delaunay) connectivity;
+there, kept memory stalled the line search, because the fan value of a non-Delaunay
+mesh can lie below the Voronoi energy the next step is measured against.
 """
 
 from __future__ import annotations
@@ -139,6 +146,7 @@ class Optimizer(eqx.Module):
     memory: str = eqx.field(static=True)
     capacity: int = eqx.field(static=True)
     safety: float
+    scale: float
     rtol: float
     gtol: float
     xtol: float
@@ -147,9 +155,22 @@ class Optimizer(eqx.Module):
     # -- pieces ------------------------------------------------------------------------
 
     def _objective(self, y, mesh):
+        # divided by the typical diagonal of the Hessian, 2 |Omega| / N for both energies
+        # (CVT: 2 m_i; ODT: 2 sum |tau| / 3), so that the solver's identity start (and
+        # every restart after a flip) takes a Lloyd-sized step instead of a gradient-sized
+        # one, which is 1 / (2 m_i) ~ N times smaller
         p = project_points(mesh, y, mesh.points, fix_boundary=self.fix_boundary)
-        e = self.energy(p, mesh)
         bad = count_inverted(_with_points(mesh, p)) > 0
+        if self.flip != "never":
+            # the energy at the Delaunay (DT_u) connectivity of the trial points: one
+            # function of the points alone, continuous across flips, so the solver's
+            # curvature pairs and Armijo reference stay valid from step to step. Flips
+            # are discrete: they see the points through stop_gradient.
+            # (an inverted trial is rejected anyway: no flipping there)
+            trial = _with_points(mesh, jax.lax.stop_gradient(p))
+            flipped = jax.lax.cond(bad, lambda m: m, lambda m: self._flip_all(m)[0], trial)
+            mesh = _with_points(flipped, p)
+        e = self.energy(p, mesh) / self.scale
         return jnp.where(bad | ~jnp.isfinite(e), jnp.inf, e), None
 
     def _grad_norm(self, mesh):
@@ -157,17 +178,17 @@ class Optimizer(eqx.Module):
         g = constrain_displacement(mesh, g, fix_boundary=self.fix_boundary)
         return e, jnp.max(jnp.abs(g))
 
+    def _flip_all(self, mesh):
+        rtol = jnp.asarray(self.flip_rtol, dtype=mesh.points.dtype)
+        return _flip_loop(
+            mesh, self.lift, rtol, jnp.asarray(3 * mesh.n_triangles + 100), self.capacity
+        )
+
     def _flip(self, mesh, k):
         if self.flip == "never":
             return mesh, jnp.int32(0)
-        dtype = mesh.points.dtype
-        rtol = jnp.asarray(self.flip_rtol, dtype=dtype)
-
-        def do(m):
-            return _flip_loop(
-                m, self.lift, rtol, jnp.asarray(3 * m.n_triangles + 100), self.capacity
-            )
-
+        rtol = jnp.asarray(self.flip_rtol, dtype=mesh.points.dtype)
+        do = self._flip_all
         if self.flip == "every":
             return do(mesh)
         if self.flip == "interval":
@@ -289,6 +310,7 @@ class Optimizer(eqx.Module):
         if self.solver is not None and self.memory == "reset":
             reset = n_flips > 0
             state = jax.lax.cond(reset, lambda: self._solver_init(y, mesh), lambda: state)
+
         e, gn = self._grad_norm(mesh)
         disp = jnp.linalg.norm(mesh.points - old, axis=-1) / local_spacing(mesh)
         max_disp = jnp.max(disp)
@@ -376,8 +398,8 @@ def make_optimizer(
     domain: Polygon | None = None,
     flip: str = "every",
     flip_every: int = 1,
-    fix_boundary: bool = False,
-    memory: str = "reset",
+    fix_boundary: bool | None = None,
+    memory: str = "keep",
     safety: float = 0.9,
     rtol: float = 1e-10,
     gtol: float = 0.0,
@@ -416,6 +438,13 @@ def make_optimizer(
         raise ValueError("`method` 'cvt-lloyd' needs the CVT energy.")
     if flip not in FLIP_SCHEDULES:
         raise ValueError(f"`flip` must be one of {FLIP_SCHEDULES}, got {flip!r}.")
+    if fix_boundary is None:
+        # ODT: boundary vertices stay put by default. The ODT energy with sliding boundary
+        # vertices is lowered by flattening boundary triangles (their interpolation error
+        # vanishes): measured at N = 1e4, L-BFGS ends with a min angle of 2e-5 degrees and
+        # the fixed point with 9.5 degrees, against 22 and 24 degrees with the boundary
+        # fixed (benchmarks/README.md). iFEM's ODT smoother fixes boundary nodes too.
+        fix_boundary = isinstance(energy, ODTEnergy)
     if memory not in ("reset", "keep"):
         raise ValueError(f"`memory` must be 'reset' or 'keep', got {memory!r}.")
     for name, val in (("rtol", rtol), ("gtol", gtol), ("xtol", xtol)):
@@ -447,6 +476,9 @@ def make_optimizer(
         memory=memory,
         capacity=default_capacity(mesh.n_triangles) if capacity is None else capacity,
         safety=safety,
+        scale=float(
+            2.0 * jnp.sum(jnp.abs(signed_areas(mesh.points, mesh.triangles))) / mesh.n_points
+        ),
         rtol=rtol,
         gtol=gtol,
         xtol=xtol,
@@ -483,7 +515,8 @@ def optimize(
     - `chunk`: iterations per compiled call (progress granularity; default all).
     - `progress`: optional callback `progress(n_steps, energy)` after each chunk.
     - `options`: `flip` (`"every"`, `"interval"`, `"violation"`, `"never"`),
-      `flip_every`, `fix_boundary`, `memory` (`"reset"`/`"keep"`), `safety` (fraction of
+      `flip_every`, `fix_boundary` (default: `True` for ODT, `False` for CVT; see
+      `make_optimizer`), `memory` (`"keep"`, default, or `"reset"`), `safety` (fraction of
       the largest non-inverting step), `rtol` (relative energy change), `gtol`
       (max-norm of the projected gradient), `xtol` (max displacement / local edge
       length), `max_degree`, `degree`, `capacity`.

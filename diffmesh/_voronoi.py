@@ -208,3 +208,145 @@ def cell_moments(cells: VoronoiCells, sites: Float[Array, "n_points 2"], rho, de
     dx = x - p0[:, :, None, :]
     energy = jnp.sum(wa * r * jnp.sum(dx * dx, axis=-1), axis=(1, 2))
     return mass, first, energy
+
+
+# --------------------------------------------------------------------------------------
+# Cell moments without cells: the signed fan of each triangle (the fast path)
+# --------------------------------------------------------------------------------------
+
+
+def default_clip_capacity(n_triangles: int) -> int:
+    """Static number of triangles whose circumcenter may leave $\\Omega$ (see
+    `fan_moments`): $\\max(256, 12\\lceil\\sqrt{T}\\rceil)$, about four per boundary edge of
+    a uniform mesh of the square, capped at $T$."""
+    return int(min(n_triangles, max(256, 12 * int(np.ceil(np.sqrt(n_triangles))))))
+
+
+def _triangle_moments(a, b, c, rho, degree):
+    """Signed $\\int \\rho$, $\\int \\rho (x - a)$, $\\int \\rho \\|x - a\\|^2$ over triangles
+    `(a, b, c)`, each given as an `(x, y)` pair of same-shape arrays (separate
+    coordinates keep XLA's CPU loops vectorised). Closed form for `rho=None` (uniform 1).
+
+    **Returns:** `(mass, (first_x, first_y), second)`.
+    """
+    e1x, e1y = b[0] - a[0], b[1] - a[1]
+    e2x, e2y = c[0] - a[0], c[1] - a[1]
+    area = 0.5 * (e1x * e2y - e1y * e2x)
+    if rho is None:
+        third = area / 3.0
+        second = (area / 6.0) * (
+            e1x * e1x + e1y * e1y + e2x * e2x + e2y * e2y + e1x * e2x + e1y * e2y
+        )
+        return area, (third * (e1x + e2x), third * (e1y + e2y)), second
+    bary, w = triangle_quadrature(degree)
+    lead = (1,) * e1x.ndim
+    l1, l2, w = (
+        bary[:, 1].reshape(lead + (-1,)),
+        bary[:, 2].reshape(lead + (-1,)),
+        w.reshape(lead + (-1,)),
+    )
+    dx = e1x[..., None] * l1 + e2x[..., None] * l2  # (..., Q)
+    dy = e1y[..., None] * l1 + e2y[..., None] * l2
+    x = jnp.stack([a[0][..., None] + dx, a[1][..., None] + dy], axis=-1)
+    wr = (area[..., None] * w) * rho(x)
+    return (
+        jnp.sum(wr, axis=-1),
+        (jnp.sum(wr * dx, axis=-1), jnp.sum(wr * dy, axis=-1)),
+        jnp.sum(wr * (dx * dx + dy * dy), axis=-1),
+    )
+
+
+def fan_moments(
+    points: Float[Array, "n_points 2"],
+    triangles: Int[Array, "n_triangles 3"],
+    rho,
+    edges: Float[Array, "n_edges 2 2"] | None,
+    degree: int = 4,
+    capacity: int | None = None,
+):
+    """Moments of every Voronoi cell (clipped to $\\Omega$) as sums over triangles, with no
+    cell polygon and no ring ordering.
+
+    ``000_6d9cd82716772d5f.txt`` "Voronoi cell", dual of the Delaunay triangulation. In a
+    triangle $(p_i, p_j, p_k)$ with circumcenter $c$ and edge midpoints $m_{ij}, m_{ik}$, the
+    part attributed to $p_i$ is the signed quadrilateral $(p_i, m_{ij}, c, m_{ik})$. The
+    midpoint $m_{ij}$ lies on the bisector of $p_ip_j$ with the circumcenters of both
+    triangles of that edge, so summed over the triangles around $p_i$ the midpoints cancel
+    and the signed fan is exactly the circumcenter polygon of the cell; for a hull site it
+    is the cell cut by its two hull edges. Hence, for any $\\Omega$ contained in the hull of
+    the sites (the mesh covers $\\Omega$),
+    $\\mathbf 1_{V_i \\cap \\Omega} = \\sum_\\tau \\pm \\mathbf 1_{\\text{piece} \\cap \\Omega}$.
+    A piece lies in a convex $\\Omega$ unless its circumcenter does not, so only triangles
+    whose circumcenter is outside $\\Omega$ are clipped (Sutherland–Hodgman), at most
+    `capacity` of them, compacted; the rest use the closed form (uniform $\\rho$) or
+    quadrature of `degree` on each piece. Everything is differentiable.
+
+    **Arguments:**
+
+    - `points`, `triangles`: a Delaunay mesh covering $\\Omega$.
+    - `rho`: an `AbstractDensity`, or `None` for $\\rho = 1$ (closed form).
+    - `edges`: `halfplanes(domain)`, or `None` for no clipping (the mesh-smoothing
+      variant, whose interior cells are never clipped).
+    - `capacity`: static bound on the number of clipped triangles (default
+      `default_clip_capacity(T)`).
+
+    **Returns:** `(mass (N,), first (N, 2), second (N,), n_clipped)` with
+    $\\int_{V_i\\cap\\Omega}\\rho$, $\\int \\rho (x - p_i)$, $\\int \\rho\\|x - p_i\\|^2$ and the
+    number of triangles that needed clipping (more than `capacity` means the moments are
+    wrong; `CVTEnergy` refuses them).
+    """
+    N = points.shape[0]
+    T = triangles.shape[0]
+    # corners on the leading axis, (3, T): XLA's CPU loops vectorise over triangles
+    X = points[:, 0][triangles.T]
+    Y = points[:, 1][triangles.T]
+    e1x, e1y, e2x, e2y = X[1] - X[0], Y[1] - Y[0], X[2] - X[0], Y[2] - Y[0]
+    l1 = e1x * e1x + e1y * e1y
+    l2 = e2x * e2x + e2y * e2y
+    two_cross = 2.0 * (e1x * e2y - e1y * e2x)
+    ccx = X[0] + (e2y * l1 - e1y * l2) / two_cross  # circumcenter, as in `circumcenters`
+    ccy = Y[0] + (e1x * l2 - e2x * l1) / two_cross
+    cx = jnp.broadcast_to(ccx, X.shape)
+    cy = jnp.broadcast_to(ccy, X.shape)
+    nx, ny = 0.5 * (X + jnp.roll(X, -1, axis=0)), 0.5 * (Y + jnp.roll(Y, -1, axis=0))
+    qx, qy = 0.5 * (X + jnp.roll(X, 1, axis=0)), 0.5 * (Y + jnp.roll(Y, 1, axis=0))
+    # two pieces per corner: (p, m_next, c) and (p, c, m_prev)
+    m1, (f1x, f1y), s1 = _triangle_moments((X, Y), (nx, ny), (cx, cy), rho, degree)
+    m2, (f2x, f2y), s2 = _triangle_moments((X, Y), (cx, cy), (qx, qy), rho, degree)
+    vals = jnp.stack([m1 + m2, f1x + f2x, f1y + f2y, s1 + s2], axis=-1)  # (3, T, 4)
+    owner = triangles.T
+    n_clipped = jnp.int32(0)
+    if edges is not None:
+        K = default_clip_capacity(T) if capacity is None else min(int(capacity), T)
+        a_e = edges[:, 0]
+        d_e = edges[:, 1] - edges[:, 0]
+        side = d_e[None, :, 0] * (ccy[:, None] - a_e[None, :, 1]) - d_e[None, :, 1] * (
+            ccx[:, None] - a_e[None, :, 0]
+        )
+        outside = jnp.any(side < 0, axis=1)
+        rank = jnp.cumsum(outside.astype(jnp.int32))
+        n_clipped = rank[-1]
+        idx = jnp.searchsorted(rank, jnp.arange(1, K + 1, dtype=rank.dtype))  # T: unused
+        safe = jnp.minimum(idx, T - 1)
+        P = jnp.stack([X[:, safe].T, Y[:, safe].T], axis=-1)  # (K, 3, 2)
+        Cs = jnp.broadcast_to(jnp.stack([ccx[safe], ccy[safe]], -1)[:, None, :], P.shape)
+        Mn = jnp.stack([nx[:, safe].T, ny[:, safe].T], axis=-1)
+        Mp = jnp.stack([qx[:, safe].T, qy[:, safe].T], axis=-1)
+        polys = jnp.stack(
+            [jnp.stack([P, Mn, Cs], axis=2), jnp.stack([P, Cs, Mp], axis=2)], axis=2
+        ).reshape(-1, 3, 2)  # (K * 3 * 2, 3, 2)
+        for e in range(edges.shape[0]):
+            polys = jax.vmap(_clip, in_axes=(0, None, None))(polys, edges[e, 0], edges[e, 1])
+        a0 = jnp.broadcast_to(jnp.repeat(P.reshape(-1, 2), 2, axis=0)[:, None, :], polys.shape)
+        nxt = jnp.roll(polys, -1, axis=1)
+        km, (kfx, kfy), ks = _triangle_moments(
+            (a0[..., 0], a0[..., 1]),
+            (polys[..., 0], polys[..., 1]),
+            (nxt[..., 0], nxt[..., 1]),
+            rho,
+            degree,
+        )
+        kv = jnp.stack([km, kfx, kfy, ks], axis=-1).sum(1).reshape(K, 3, 2, 4).sum(2)
+        vals = vals.at[:, idx].set(jnp.swapaxes(kv, 0, 1), mode="drop")
+    out = jax.ops.segment_sum(vals.reshape(-1, 4), owner.reshape(-1), num_segments=N)
+    return out[:, 0], out[:, 1:3], out[:, 3], n_clipped

@@ -85,8 +85,17 @@ def write_mesh(path: str | os.PathLike, mesh: Mesh, *, file_format: str | None =
         if path.suffix.lower() == ".msh" and file_format is None:
             file_format = "gmsh22"
         meshio.write(tmp, out, file_format=file_format)
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def _umask() -> int:
+    """The process umask (read by setting and restoring it): files written through
+    `mkstemp` (mode 0600) get the mode a plain `open` would give them."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask

@@ -250,12 +250,17 @@ def test_odt_energy_in_3d_on_tetrahedra():
 
 
 @pytest.mark.parametrize(
-    "n, mode",
-    [(n, "clipped") for n in SIZES] + [(n, "interior") for n in SIZES[1:]],
-)  # a 10-vertex mesh has no vertex away from the boundary for the interior variant
-def test_cvt_autodiff_equals_2m_p_minus_c(n, mode):
+    "n, mode, algorithm",
+    [(n, "clipped", "polygon") for n in SIZES]
+    + [(n, "interior", a) for n in SIZES[1:] for a in ("polygon", "fan")],
+)  # a 10-vertex mesh has no vertex away from the boundary for the interior variant;
+# the clipped fan algorithm uses the formula as its derivative, so it is checked against
+# finite differences and the polygon algorithm instead (test_cvt_fan_*)
+def test_cvt_autodiff_equals_2m_p_minus_c(n, mode, algorithm):
     mesh = square_mesh(n, n)
-    energy = dm.CVTEnergy(domain=dm.unit_square() if mode == "clipped" else None)
+    energy = dm.CVTEnergy(
+        domain=dm.unit_square() if mode == "clipped" else None, algorithm=algorithm
+    )
     g_ad = jax.grad(energy)(mesh.points, mesh)
     g_an = energy.gradient(mesh)
     mask = None if mode == "clipped" else deep_interior(mesh)
@@ -267,7 +272,10 @@ def test_cvt_autodiff_equals_2m_p_minus_c(n, mode):
 def test_cvt_with_density_gradient(mode):
     mesh = square_mesh(300, 1, kind="jittered")
     energy = dm.CVTEnergy(
-        rho=BUMP, domain=dm.unit_square() if mode == "clipped" else None, degree=12
+        rho=BUMP,
+        domain=dm.unit_square() if mode == "clipped" else None,
+        degree=12,
+        algorithm="polygon" if mode == "clipped" else "fan",
     )
     g_ad = jax.grad(energy)(mesh.points, mesh)
     g_an = energy.gradient(mesh)
@@ -280,15 +288,20 @@ def test_cvt_with_interior_sites_only_in_convex_domain():
     # all sites free: sites need not sit on the boundary of the clipping domain
     pts = np.random.default_rng(0).uniform(0.2, 0.8, (80, 2))
     mesh = dm.delaunay(pts)
-    energy = dm.CVTEnergy(domain=dm.unit_square())
+    energy = dm.CVTEnergy(domain=dm.unit_square(), algorithm="polygon")
     _, mass, _, _ = energy.terms(mesh.points, mesh)
     assert float(jnp.sum(mass)) == pytest.approx(1.0, rel=1e-12)
     assert rel_err(jax.grad(energy)(mesh.points, mesh), energy.gradient(mesh)) <= 1e-10
+    # the fan algorithm needs the mesh to cover the domain: NaN under jit, an error first
+    fan = dm.CVTEnergy(domain=dm.unit_square())
+    assert np.isnan(float(eqx.filter_jit(fan.value)(mesh)))
+    with pytest.raises(ValueError, match="does not cover|covers an area"):
+        fan.validate(mesh)
 
 
 def test_cvt_check_grads():
     mesh = square_mesh(40, 3, kind="jittered")
-    energy = dm.CVTEnergy(rho=BUMP, domain=dm.unit_square(), degree=6)
+    energy = dm.CVTEnergy(rho=BUMP, domain=dm.unit_square(), degree=6, algorithm="polygon")
     check_grads(
         lambda p: energy(p, mesh),
         (mesh.points,),
@@ -297,6 +310,68 @@ def test_cvt_check_grads():
         eps=1e-6,
         rtol=1e-4,
     )
+
+
+LINEAR = dm.DensityFunction(lambda x: 1.0 + x[0] + 2.0 * x[1])  # rho |x - p|^2 is cubic
+
+
+@pytest.mark.parametrize("n", SIZES)
+@pytest.mark.parametrize("rho", [None, LINEAR], ids=["uniform", "linear"])
+@pytest.mark.parametrize("mode", ["clipped", "interior"])
+def test_cvt_fan_equals_polygon(n, rho, mode):
+    """The fast path against the reference: same masses, centroids, energy terms and
+    gradients (both exact: closed form or quadrature of degree 4 on a cubic)."""
+    mesh = square_mesh(n, 100 + n)
+    domain = dm.unit_square() if mode == "clipped" else None
+    fan = dm.CVTEnergy(rho=rho, domain=domain)
+    ref = dm.CVTEnergy(rho=rho, domain=domain, algorithm="polygon")
+    _, m1, c1, e1 = fan.terms(mesh.points, mesh)
+    _, m2, c2, e2 = ref.terms(mesh.points, mesh)
+    assert rel_err(m1, m2) <= 1e-12
+    assert rel_err(e1, e2) <= 1e-12
+    assert np.abs(np.asarray(c1) - np.asarray(c2)).max() <= 1e-12
+    assert float(fan.value(mesh)) == pytest.approx(float(ref.value(mesh)), rel=1e-12)
+    g1 = jax.grad(fan)(mesh.points, mesh)
+    g2 = jax.grad(ref)(mesh.points, mesh)
+    assert rel_err(g1, g2) <= 1e-10
+
+
+def _tangent_direction(mesh, seed):
+    d = np.random.default_rng(seed).normal(size=np.shape(mesh.points))
+    return dm.constrain_displacement(mesh, jnp.asarray(d))
+
+
+def test_cvt_fan_derivatives_against_finite_differences():
+    """Value, gradient and Hessian-vector product of the fan energy along motions that
+    keep boundary vertices on the boundary (corners fixed), by central differences."""
+    mesh = square_mesh(200, 5, kind="jittered")
+    energy = dm.CVTEnergy(rho=BUMP, domain=dm.unit_square(), degree=8)
+    d = _tangent_direction(mesh, 0)
+    h = 1e-6
+    f = lambda s: float(energy(mesh.points + s * d, mesh))  # noqa: E731
+    fd = (f(h) - f(-h)) / (2 * h)
+    g = jax.grad(energy)(mesh.points, mesh)
+    assert float(jnp.vdot(g, d)) == pytest.approx(fd, rel=1e-6)
+    # the gradient in every direction, boundary-normal included, is 2 m (p - c)
+    assert rel_err(g, energy.gradient(mesh)) <= 1e-12
+    grad = jax.grad(energy)
+    hvp = jax.jvp(lambda p: grad(p, mesh), (mesh.points,), (d,))[1]
+    fd_g = (grad(mesh.points + h * d, mesh) - grad(mesh.points - h * d, mesh)) / (2 * h)
+    free = interior(mesh)  # interior rows: boundary rows hold the normal reaction
+    assert rel_err(hvp, fd_g, free) <= 1e-5
+
+
+def test_cvt_fan_clip_capacity():
+    mesh = square_mesh(300, 2)
+    n_clipped = int(dm.CVTEnergy(domain=dm.unit_square()).clipped_count(mesh))
+    assert n_clipped >= 2
+    small = dm.CVTEnergy(domain=dm.unit_square(), clip_capacity=n_clipped - 1)
+    assert np.isnan(float(small.value(mesh)))
+    with pytest.raises(ValueError, match="clip_capacity"):
+        small.validate(mesh)
+    exact = dm.CVTEnergy(domain=dm.unit_square(), clip_capacity=n_clipped)
+    ref = dm.CVTEnergy(domain=dm.unit_square(), algorithm="polygon")
+    assert float(exact.value(mesh)) == pytest.approx(float(ref.value(mesh)), rel=1e-12)
 
 
 def test_cvt_masses_and_monte_carlo():
@@ -323,7 +398,8 @@ def test_cvt_masses_and_monte_carlo():
 
 def test_lloyd_map_is_the_centroid_and_decreases_energy():
     mesh = square_mesh(200, 8, kind="jittered")
-    energy = dm.CVTEnergy(domain=dm.unit_square())
+    # every site moves, boundary ones off the boundary: the polygon algorithm
+    energy = dm.CVTEnergy(domain=dm.unit_square(), algorithm="polygon")
     new = energy.update(mesh)
     e0 = float(energy.value(mesh))
     mesh2, _ = dm.flip_to_delaunay(mesh.with_points(new))
@@ -396,12 +472,15 @@ def test_degree_overflow_is_an_error_under_jit():
     pts = np.vstack([[0.0, 0.0], np.stack([np.cos(t), np.sin(t)], 1)])
     tris = [[0, 1 + i, 1 + (i + 1) % 10] for i in range(10)]
     mesh = dm.Mesh.from_arrays(pts, tris)
-    energy = dm.CVTEnergy(max_degree=8)
+    energy = dm.CVTEnergy(max_degree=8, algorithm="polygon")
     cells = dm.voronoi_cells(mesh, None, max_degree=8)
     assert bool(cells.overflow[0]) and not bool(cells.overflow[1:].any())
     with pytest.raises(Exception, match="max_degree"):
         jax.block_until_ready(eqx.filter_jit(energy.value)(mesh))
-    assert float(dm.CVTEnergy(max_degree=10).value(mesh)) > 0
+    wide = float(dm.CVTEnergy(max_degree=10, algorithm="polygon").value(mesh))
+    assert wide > 0
+    # the fan algorithm has no degree limit
+    assert float(dm.CVTEnergy().value(mesh)) == pytest.approx(wide, rel=1e-12)
 
 
 def test_energies_compile_once_and_vmap():

@@ -143,10 +143,10 @@ def test_fix_boundary_keeps_every_boundary_vertex(square_mesh):
 
 
 def test_memory_policy_is_recorded(square_mesh):
-    reset = dm.optimize(square_mesh, "odt", "lbfgs", max_steps=40, domain=dm.unit_square())
-    keep = dm.optimize(
-        square_mesh, "odt", "lbfgs", max_steps=40, domain=dm.unit_square(), memory="keep"
+    reset = dm.optimize(
+        square_mesh, "odt", "lbfgs", max_steps=40, domain=dm.unit_square(), memory="reset"
     )
+    keep = dm.optimize(square_mesh, "odt", "lbfgs", max_steps=40, domain=dm.unit_square())
     assert reset.history["reset"].sum() > 0
     assert keep.history["reset"].sum() == 0
     assert np.array_equal(reset.history["reset"] > 0, reset.history["flips"] > 0)

@@ -21,11 +21,12 @@ from .._functions import (
     SquaredNorm,
     as_convex_function,
 )
+from .._geometry import signed_areas
 from .._mesh import Mesh, VertexKind
 from .._metrics import count_inverted
 from .._quadrature import quadrature_points
-from .._voronoi import VoronoiCells, halfplanes
-from ._cvt import cvt_gradient, cvt_terms
+from .._voronoi import VoronoiCells, default_clip_capacity, halfplanes
+from ._cvt import cvt_fan_energy, cvt_fan_terms, cvt_gradient, cvt_terms
 from ._odt import odt_energy, odt_update
 
 
@@ -121,34 +122,77 @@ class ODTEnergy(AbstractEnergy):
 class CVTEnergy(AbstractEnergy):
     """$E(P) = \\sum_i \\int_{V_i \\cap \\Omega} \\rho\\,\\|x - p_i\\|^2 dx$.
 
+    ``000_6d9cd82716772d5f.txt`` "Voronoi Diagram" and "Centroidal Voronoi tessellation".
     With a convex `domain`, every site is free and its Voronoi cell is clipped exactly to
     $\\Omega$. With `domain=None`, only interior vertices contribute, with their unclipped
     dual cells (the mesh-smoothing variant, for non-convex domains and domains with holes;
     boundary vertices stay where they are). The mesh must be Delaunay (flip first).
 
-    **Arguments:** `rho`: density; `domain`: a convex `Polygon` or `None`; `max_degree`:
-    static ring capacity per vertex (a vertex of higher degree raises an error when the
-    energy is evaluated, also under jit, via `eqx.error_if`); `degree`: quadrature
-    degree.
+    Two exact algorithms give the same values (tested to 1e-12):
+
+    - `"fan"` (default): each triangle's signed share of its three cells, summed per
+      vertex; only triangles whose circumcenter leaves $\\Omega$ are clipped
+      (`fan_moments`). Needs the mesh to cover $\\Omega$ (its boundary on $\\partial\\Omega$,
+      checked under jit), at most `clip_capacity` clipped triangles (default
+      `default_clip_capacity(T)`, checked under jit), and has no degree limit.
+    - `"polygon"`: the cell polygons (`voronoi_cells`) clipped one by one; also when the
+      sites do not reach $\\partial\\Omega$. Vertex degree is limited by `max_degree`.
+
+    **Arguments:** `rho`: density; `domain`: a convex `Polygon` or `None`; `algorithm`:
+    `"fan"` or `"polygon"`; `max_degree`: ring capacity of the polygon algorithm;
+    `degree`: quadrature degree (unused for uniform $\\rho$ by the fan, which is closed
+    form); `clip_capacity`: static bound of the fan algorithm.
     """
 
     rho: AbstractDensity
     edges: Float[Array, "n_edges 2 2"] | None
+    domain_area: float | None = eqx.field(static=True)
+    algorithm: str = eqx.field(static=True)
     max_degree: int = eqx.field(static=True)
     degree: int = eqx.field(static=True)
+    clip_capacity: int | None = eqx.field(static=True)
 
-    def __init__(self, rho=None, domain=None, max_degree: int = 16, degree: int = 4):
+    def __init__(
+        self,
+        rho=None,
+        domain=None,
+        max_degree: int = 16,
+        degree: int = 4,
+        *,
+        algorithm: str = "fan",
+        clip_capacity: int | None = None,
+    ):
         self.rho = as_density(rho)
         self.edges = None if domain is None else halfplanes(domain)
+        self.domain_area = None if domain is None else float(domain.area)
+        if algorithm not in ("fan", "polygon"):
+            raise ValueError(f"`algorithm` must be 'fan' or 'polygon', got {algorithm!r}.")
         if not isinstance(max_degree, int) or max_degree < 3:
             raise ValueError(f"`max_degree` must be an integer >= 3, got {max_degree!r}.")
         if not isinstance(degree, int) or degree < 1:
             raise ValueError(f"`degree` must be a positive integer, got {degree!r}.")
+        if clip_capacity is not None and (not isinstance(clip_capacity, int) or clip_capacity < 1):
+            raise ValueError(
+                f"`clip_capacity` must be a positive integer or None, got {clip_capacity!r}."
+            )
+        self.algorithm = algorithm
         self.max_degree = max_degree
         self.degree = degree
+        self.clip_capacity = clip_capacity
 
     def terms(self, points, mesh: Mesh):
-        """`(cells, mass, centroid, energy)` per site (see `cvt_terms`)."""
+        """`(cells, mass, centroid, energy)` per site (see `cvt_terms`; `cells` is `None`
+        for the fan algorithm)."""
+        if self.algorithm == "fan":
+            n_clipped, mass, centroid, energy = cvt_fan_terms(
+                points, mesh, self.rho, self.edges, self.degree, self.clip_capacity
+            )
+            if self.edges is not None:
+                ok = self._fan_ok(points, mesh, n_clipped)
+                mass = jnp.where(ok, mass, jnp.nan)
+                energy = jnp.where(ok, energy, jnp.nan)
+                centroid = jnp.where(ok, centroid, jnp.nan)
+            return None, mass, centroid, energy
         cells, mass, centroid, energy = cvt_terms(
             points, mesh, self.rho, self.edges, self.max_degree, self.degree
         )
@@ -159,13 +203,63 @@ class CVTEnergy(AbstractEnergy):
         )
         return cells, mass, centroid, energy
 
+    def validate(self, mesh):
+        """Also: for the fan algorithm in a domain, the mesh must cover $\\Omega$ and fit
+        `clip_capacity`."""
+        super().validate(mesh)
+        if self.algorithm != "fan" or self.edges is None:
+            return
+        covered = float(jnp.sum(signed_areas(mesh.points, mesh.triangles)))
+        if abs(covered - self.domain_area) > 1e-9 * self.domain_area:
+            raise ValueError(
+                f"`mesh` covers an area of {covered:.12g}, not the domain's "
+                f"{self.domain_area:.12g}: CVTEnergy(algorithm='fan') needs the mesh boundary "
+                "on the domain boundary; use algorithm='polygon' for free sites."
+            )
+        n_clipped = int(self.clipped_count(mesh))
+        cap = self.clip_capacity or default_clip_capacity(mesh.n_triangles)
+        if n_clipped > cap:
+            raise ValueError(
+                f"{n_clipped} triangles of `mesh` have their circumcenter outside the domain, "
+                f"more than clip_capacity={cap}; pass a larger `clip_capacity`."
+            )
+
+    def clipped_count(self, mesh: Mesh):
+        """Number of triangles whose circumcenter lies outside $\\Omega$ (those the fan
+        algorithm clips; compare with `clip_capacity`)."""
+        if self.edges is None:
+            return jnp.int32(0)
+        return cvt_fan_terms(mesh.points, mesh, self.rho, self.edges, self.degree, None)[0]
+
+    def _fan_ok(self, points, mesh, n_clipped):
+        """Whether the fan algorithm's moments are exact: at most `clip_capacity` clipped
+        triangles, and the mesh covers $\\Omega$. Where not, the energy is NaN (an
+        optimisation then stops with `Result.NONFINITE`; `validate` explains)."""
+        cap = (
+            default_clip_capacity(mesh.n_triangles)
+            if self.clip_capacity is None
+            else self.clip_capacity
+        )
+        covered = jnp.sum(signed_areas(jax.lax.stop_gradient(points), mesh.triangles))
+        return (n_clipped <= cap) & (jnp.abs(covered - self.domain_area) <= 1e-9 * self.domain_area)
+
     def __call__(self, points, mesh):
-        _, _, _, energy = self.terms(jnp.asarray(points), mesh)
+        points = jnp.asarray(points)
+        if self.algorithm == "fan" and self.edges is not None:
+            energy, n_clipped = cvt_fan_energy(
+                points, mesh, self.rho, self.edges, self.degree, self.clip_capacity
+            )
+            return jnp.where(self._fan_ok(points, mesh, n_clipped), energy, jnp.nan)
+        _, _, _, energy = self.terms(points, mesh)
         return jnp.sum(energy)
 
     def cells(self, mesh: Mesh) -> VoronoiCells:
-        """The (clipped) Voronoi cells of the mesh vertices."""
-        return self.terms(mesh.points, mesh)[0]
+        """The (clipped) Voronoi cells of the mesh vertices, as polygons (for plotting and
+        inspection; always by the polygon algorithm)."""
+        cells = cvt_terms(mesh.points, mesh, self.rho, self.edges, self.max_degree, self.degree)[0]
+        return eqx.error_if(
+            cells, jnp.any(cells.overflow), "a vertex has more incident triangles than max_degree"
+        )
 
     def gradient(self, mesh: Mesh) -> Float[Array, "n_points 2"]:
         """The analytic gradient $2 m_i (p_i - c_i)$ (zero rows for excluded sites)."""
