@@ -187,7 +187,10 @@ def load_config(path: str | os.PathLike | None = None, overrides=()) -> DictConf
     try:
         if path is not None:
             if not os.path.isfile(path):
-                raise ConfigError(f"config file {str(path)!r} does not exist.")
+                raise ConfigError(
+                    f"config file {str(path)!r} does not exist (the optional first argument "
+                    "is a YAML file; the others are key=value overrides)."
+                )
             try:
                 loaded = OmegaConf.load(path)
             except Exception as e:  # yaml errors
