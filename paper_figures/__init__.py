@@ -1,0 +1,279 @@
+"""Regenerate every figure from saved experiment results (running missing experiments).
+
+`python -m paper_figures [--smoke] [--force] [--only NAME ...]` (or `diffmesh figures`).
+Figures go to `paper_figures/output/{full,smoke}/*.png`, each written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+import diffmesh as dm
+from diffmesh._plot import _pyplot, plot_mesh, save_figure
+from experiments import enable_compilation_cache, get
+
+
+OUT = Path(__file__).resolve().parent / "output"
+
+
+def _mesh(d):
+    return dm.Mesh.from_arrays(np.asarray(d["points"]), np.asarray(d["triangles"]))
+
+
+def fig_meshes(smoke, force):
+    """Meshes before and after each method on the unit square."""
+    q = get("quality", smoke, force)
+    keys = [k for k in q["meshes"] if k.startswith("square/")]
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 5))
+    for ax, key in zip(np.atleast_1d(axes), keys, strict=True):
+        m = _mesh(q["meshes"][key])
+        row = next(
+            r
+            for r in q["rows"]
+            if key.endswith(f"{r['energy']}/{r['method']}") or key.endswith(r["energy"])
+        )
+        plot_mesh(m, ax=ax, color_by="none", title=f"{key}: min angle {row['min_angle_deg']:.1f}°")
+    fig.suptitle(f"Unit square, {q['n']} vertices: initial mesh and each method's result")
+    return fig
+
+
+def fig_voronoi_density(smoke, force):
+    """Voronoi cells of the CVT with a 1:16 density jump, coloured by rho at the site."""
+    from matplotlib.collections import PolyCollection
+
+    r = get("density_u", smoke, force)
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 6))
+    pc = PolyCollection(np.asarray(r["cells"]), array=np.asarray(r["rho_at_sites"]), cmap="magma")
+    pc.set_edgecolor("k")
+    pc.set_linewidth(0.2)
+    ax.add_collection(pc)
+    fig.colorbar(pc, ax=ax, label="density ρ at the site")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    ax.set_title(
+        f"CVT cells, ρ = 1 → 16 across x = 1/2: vertex ratio {r['density_ratio']:.2f} "
+        f"(asymptotic ρ^1/2 = {r['predicted_ratio']:.0f})"
+    )
+    return fig
+
+
+def fig_convergence(smoke, force):
+    """Energy gap against iteration and wall time, log scale."""
+    c = get("convergence", smoke, force)
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 2, figsize=(13, 9))
+    for row, energy in enumerate(("odt", "cvt")):
+        runs = [r for r in c["runs"] if r["energy"] == energy]
+        best = min(min(r["energy_history"]) for r in runs)
+        for r in runs:
+            e = np.asarray(r["energy_history"])
+            gap = (e - best) / best
+            gap = np.where(gap > 0, gap, np.nan)  # the best run reaches 0: not drawable
+            label = f"{r['method']} (flips: {r['flip']})"
+            t = np.arange(len(e)) * r["time_per_iteration_s"]
+            axes[row, 0].semilogy(gap, label=label)
+            axes[row, 1].semilogy(t, gap, label=label)
+        axes[row, 0].set_xlabel("iteration")
+        axes[row, 1].set_xlabel("wall time (s, after compilation)")
+        for ax in axes[row]:
+            ax.set_ylabel("relative energy gap (E - E_best) / E_best")
+            ax.set_title(f"{energy.upper()}, N = {c['n']}")
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def fig_min_angle_hist(smoke, force):
+    """Histogram of the smallest angle of each triangle, per method, on the square."""
+    q = get("quality", smoke, force)
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for r in q["rows"]:
+        if r["domain"] != "square":
+            continue
+        ax.hist(
+            np.asarray(r["triangle_min_angles"]),
+            bins=60,
+            range=(0, 60),
+            histtype="step",
+            label=f"{r['energy']} {r['method']}",
+        )
+    ax.set_xlabel("smallest angle of a triangle (degrees)")
+    ax.set_ylabel("number of triangles")
+    ax.set_title(f"Min-angle distribution, unit square, N = {q['n']}")
+    ax.legend()
+    return fig
+
+
+def fig_lifting(smoke, force):
+    """The lifting map: points on the paraboloid, the lower hull is the Delaunay
+    triangulation (``000_6d9cd82716772d5f.txt`` "Lifting map")."""
+    plt = _pyplot()
+    pts = np.random.default_rng(3).random((25 if smoke else 40, 2)) * 2 - 1
+    mesh = dm.delaunay(pts)
+    t = np.asarray(mesh.triangles)
+    z = np.sum(pts**2, axis=1)
+    fig = plt.figure(figsize=(8, 7))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot_trisurf(pts[:, 0], pts[:, 1], z, triangles=t, alpha=0.6, cmap="viridis", edgecolor="k")
+    ax.plot_trisurf(
+        pts[:, 0], pts[:, 1], np.zeros_like(z), triangles=t, color="w", edgecolor="k", alpha=0.3
+    )
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    ax.set_zlabel("u = x² + y²")
+    ax.set_title("Lifting map: the lower hull of the lifted points projects to the DT")
+    return fig
+
+
+def fig_lawson_flip(smoke, force):
+    """One Lawson flip: the illegal diagonal replaced by the legal one."""
+    pts = np.array([[0.0, 0.0], [1.0, -0.15], [1.6, 0.9], [0.2, 1.0]])
+    bad = dm.Mesh.from_arrays(pts, [[0, 1, 2], [0, 2, 3]])
+    good, n = dm.flip_to_delaunay(bad)
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 5))
+    for ax, m, title in (
+        (axes[0], bad, "before: edge (0, 2) is illegal"),
+        (axes[1], good, f"after {int(n)} flip: Delaunay"),
+    ):
+        plot_mesh(m, ax=ax, color_by="min_angle", title=title)
+        cc = np.asarray(dm.circumcenters(m.points, m.triangles))
+        for c, tri in zip(cc, np.asarray(m.triangles), strict=True):
+            r = np.linalg.norm(pts[tri[0]] - c)
+            ax.add_patch(_pyplot().Circle(c, r, fill=False, ls="--", lw=0.8))
+        ax.set_xlim(-0.6, 2.2)
+        ax.set_ylim(-0.9, 1.7)
+    return fig
+
+
+def fig_dt_h(smoke, force):
+    """ODT for u = x^T H x: DT_H, elements stretched by sqrt(lambda_max / lambda_min)."""
+    a = get("anisotropic", smoke, force)
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 6))
+    plot_mesh(
+        _mesh(a["mesh_isotropic"]),
+        ax=axes[0],
+        color_by="none",
+        title=f"u = |x|²: median x/y extent {a['ratio_isotropic']:.2f}",
+    )
+    plot_mesh(
+        _mesh(a["mesh"]),
+        ax=axes[1],
+        color_by="none",
+        title=f"u = xᵀHx, H = diag(1, {a['stretch'] ** 2:g}): extent {a['ratio_anisotropic']:.2f} "
+        f"(predicted {a['predicted_ratio']:g})",
+    )
+    return fig
+
+
+def fig_error_rate(smoke, force):
+    """Q(T, |x|^2, 1) against N, with the N^(-2/n) slope."""
+    r = get("interpolation_rate", smoke, force)
+    rows = r["rows"]
+    n = np.array([x["n"] for x in rows], float)
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 5))
+    ax.loglog(
+        n,
+        [x["Q1_random"] for x in rows],
+        "o-",
+        label=f"random Delaunay (slope {r['slope_random']:.2f})",
+    )
+    ax.loglog(n, [x["Q1_odt"] for x in rows], "s-", label=f"after ODT (slope {r['slope_odt']:.2f})")
+    ref = rows[0]["Q1_odt"] * (n / n[0]) ** -1.0
+    ax.loglog(n, ref, "k--", label="N^(-2/n) = N^-1")
+    ax.set_xlabel("number of vertices N")
+    ax.set_ylabel("Q(T, |x|², 1) = ||f - f_I||_L1")
+    ax.set_title("Interpolation error rate (seed 002, Theorems 4.1-4.2)")
+    ax.legend()
+    return fig
+
+
+def fig_flip_counts(smoke, force):
+    """Lawson flips from DT_H starts versus n, against n(n-1)/2."""
+    r = get("flip_counts", smoke, force)
+    rows = r["rows"]
+    n = np.array([x["n"] for x in rows], float)
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 5))
+    ax.loglog(
+        n,
+        [x["flips"] for x in rows],
+        "o",
+        label=f"flips (fitted slope {r['slope_flips_vs_n']:.2f})",
+    )
+    ns = np.unique(n)
+    ax.loglog(ns, ns * (ns - 1) / 2, "k--", label="bound n(n-1)/2")
+    ax.set_xlabel("number of points n")
+    ax.set_ylabel("Lawson flips to the Delaunay triangulation")
+    ax.set_title(f"Flips from DT_H starts, H = diag(1, {r['stretch']:g})")
+    ax.legend()
+    return fig
+
+
+def fig_optimality(smoke, force):
+    """The DT against random regular triangulations of the same points."""
+    r = get("delaunay_optimality", smoke, force)
+    keys = list(r["measures"])
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 3, figsize=(14, 8))
+    for ax, key in zip(axes.ravel(), keys, strict=False):
+        m = r["measures"][key]
+        ax.hist(np.asarray(m["others"]), bins=30, color="0.6", label="random DT_H")
+        ax.axvline(m["delaunay"], color="r", label="Delaunay")
+        ax.set_title(
+            f"{key}: DT at least as good in {100 * m['fraction_dt_at_least_as_good']:.0f}%"
+        )
+        ax.set_xlabel(key)
+        ax.set_ylabel("count")
+        ax.legend(fontsize=7)
+    fig.suptitle(f"{r['n']} points, {r['n_random']} other triangulations")
+    fig.tight_layout()
+    return fig
+
+
+FIGURES = {
+    f.__name__.removeprefix("fig_"): f
+    for f in (
+        fig_meshes,
+        fig_voronoi_density,
+        fig_convergence,
+        fig_min_angle_hist,
+        fig_lifting,
+        fig_lawson_flip,
+        fig_dt_h,
+        fig_error_rate,
+        fig_flip_counts,
+        fig_optimality,
+    )
+}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m paper_figures", description=__doc__.splitlines()[0]
+    )
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes: everything in about a minute")
+    ap.add_argument("--force", action="store_true", help="rerun experiments that have results")
+    ap.add_argument("--only", nargs="+", choices=sorted(FIGURES), help="just these figures")
+    ap.add_argument("--out", default=None, help="figure folder (default paper_figures/output/...)")
+    args = ap.parse_args(argv)
+    enable_compilation_cache()
+    out = Path(args.out) if args.out else OUT / ("smoke" if args.smoke else "full")
+    t0 = time.perf_counter()
+    for name in args.only or FIGURES:
+        path = save_figure(FIGURES[name](args.smoke, args.force), out / f"{name}.png")
+        print(f"wrote {path}")
+    print(f"{len(args.only or FIGURES)} figures in {time.perf_counter() - t0:.1f} s")
+    return 0

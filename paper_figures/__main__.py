@@ -1,0 +1,6 @@
+"""`python -m paper_figures`."""
+
+from . import main
+
+
+raise SystemExit(main())
