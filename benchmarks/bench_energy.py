@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 
-METHODS = ["numpy-odt", "odt-closed", "odt-quadrature", "cvt-clipped"]
+METHODS = ["numpy-odt", "odt-closed", "odt-quadrature", "cvt-clipped", "cvt-fan"]
 
 
 def numpy_odt_value_and_grad(points, triangles):
@@ -65,8 +65,10 @@ def one(method, n, repeats):
         elif method == "odt-quadrature":
             rho = dm.GaussianBumps([[0.3, 0.6]], [0.2], [4.0])
             energy = dm.ODTEnergy(u=dm.ExpSquaredNorm(1.0), rho=rho, degree=4)
-        else:
-            energy = dm.CVTEnergy(domain=dm.unit_square(), max_degree=12)
+        elif method == "cvt-fan":
+            energy = dm.CVTEnergy(domain=dm.unit_square())
+        else:  # cvt-clipped: the cell-polygon reference algorithm
+            energy = dm.CVTEnergy(domain=dm.unit_square(), max_degree=12, algorithm="polygon")
         vg = eqx.filter_jit(jax.value_and_grad(energy))
         fn = lambda: vg(mesh.points, mesh)
         block = jax.block_until_ready

@@ -21,7 +21,7 @@ import numpy as np
 import diffmesh as dm
 
 
-def run(mesh, energy, method, max_steps, rtol):
+def run(mesh, energy, method, max_steps, rtol, memory="keep"):
     first = 5  # the first chunk carries the compilation; later chunks time the iterations
     sol = dm.optimize(
         mesh,
@@ -31,17 +31,21 @@ def run(mesh, energy, method, max_steps, rtol):
         domain=dm.unit_square(),
         rtol=rtol,
         chunk=first,
+        memory=memory,
     )
     h = sol.history
     per_step = (sol.wall_time_s - sol.compile_time_s) / max(sol.n_steps - first, 1)
     return sol, {
         "energy": energy,
         "method": method,
+        "memory": memory if method == "lbfgs" else "-",
         "result": sol.result_name,
         "iterations": sol.n_steps,
         "wall_s": sol.wall_time_s,
         "compile_and_first_chunk_s": sol.compile_time_s,
         "final_energy": float(h["energy"][-1]),
+        "normalized_energy": float(h["energy"][-1]) * mesh.n_points,
+        "radius_ratio_p1": float(np.percentile(np.asarray(dm.radius_ratio(sol.mesh)), 1)),
         "min_angle_deg": float(h["min_angle_deg"][-1]),
         "max_inverted_any_iteration": int(h["n_inverted"].max()),
         "flips_total": int(h["flips"].sum()),
@@ -73,6 +77,11 @@ def main():
                 print(json.dumps(row), flush=True)
                 rows.append(row)
                 sols[method] = (sol, row)
+            # the pre-change baseline: memory reset after every flip (capped at 400 steps)
+            _, row = run(mesh, energy, "lbfgs", min(args.max_steps, 400), args.rtol, "reset")
+            row["n_points"] = n
+            print(json.dumps(row), flush=True)
+            rows.append(row)
             (s_fp, r_fp), (s_lb, r_lb) = sols[fixed], sols["lbfgs"]
             target = max(r_fp["final_energy"], r_lb["final_energy"])
             k_fp, k_lb = reach(s_fp.history, target), reach(s_lb.history, target)

@@ -322,6 +322,9 @@ class Optimizer(eqx.Module):
         tiny = (self.solver is None) & (alpha < 1e-6) & (n_flips == 0)
         stuck = jnp.where(tiny, c["stuck"] + 1, stuck)
         converged = converged & ~tiny
+        # a small energy change from a step that backtracking cut short is no sign of
+        # convergence: the relative-change test counts for (nearly) full steps only
+        converged = converged & ((alpha >= 0.5) | (gn <= self.gtol))
         stalled = stuck >= (1 if self.solver is None else 20)
         k1 = k + 1
         hist = c["hist"]
