@@ -279,3 +279,52 @@ def test_jaxopt_lbfgs_cross_check():
     pts, e = dm.jaxopt_minimize(mesh, dm.ODTEnergy(rho=rho))
     assert float(e) == pytest.approx(float(sol.history["energy"][-1]), rel=1e-10)
     assert float(jnp.abs(pts - sol.mesh.points).max()) < 1e-6
+
+
+class _NaNAfterMoving(dm.AbstractEnergy):
+    """The ODT energy, except NaN once any vertex has moved more than `limit` from where
+    the run started: a run that diverges numerically after a few good steps."""
+
+    inner: dm.ODTEnergy
+    start: jax.Array
+    limit: float
+    rho: dm.AbstractDensity
+    degree: int = eqx.field(static=True)
+
+    def __init__(self, mesh, limit):
+        self.inner = dm.ODTEnergy()
+        self.start = mesh.points
+        self.limit = limit
+        self.rho = self.inner.rho
+        self.degree = self.inner.degree
+
+    def __call__(self, points, mesh):
+        e = self.inner(points, mesh)
+        moved = jnp.max(jnp.linalg.norm(points - self.start, axis=1))
+        return jnp.where(moved > self.limit, jnp.nan, e)
+
+    def update(self, mesh):
+        return self.inner.update(mesh)
+
+
+def test_nan_region_stalls_with_the_last_valid_mesh(square_mesh):
+    # every trial beyond the NaN boundary is rejected (objective +inf): the run stops
+    # with a result code and a mesh on the finite side, never NaN
+    energy = _NaNAfterMoving(square_mesh, limit=0.02)
+    sol = dm.optimize(square_mesh, energy, "lbfgs", max_steps=300, domain=dm.unit_square())
+    assert sol.result in (dm.Result.STALLED, dm.Result.MAX_STEPS_REACHED), sol.result_name
+    p = np.asarray(sol.mesh.points)
+    assert np.isfinite(p).all()
+    assert np.linalg.norm(p - np.asarray(square_mesh.points), axis=1).max() <= 0.02
+    assert np.isfinite(sol.history["energy"]).all()
+    assert float(energy.value(sol.mesh)) < float(energy.value(square_mesh))
+    valid_history(sol)
+
+
+def test_nonfinite_energy_returns_result_code_and_last_finite_mesh(square_mesh):
+    energy = _NaNAfterMoving(square_mesh, limit=-1.0)  # NaN from the start
+    sol = dm.optimize(square_mesh, energy, "lbfgs", max_steps=50, domain=dm.unit_square())
+    assert sol.result == dm.Result.NONFINITE, sol.result_name
+    assert sol.n_steps == 1
+    assert np.array_equal(np.asarray(sol.mesh.points), np.asarray(square_mesh.points))
+    assert np.array_equal(np.asarray(sol.mesh.triangles), np.asarray(square_mesh.triangles))
