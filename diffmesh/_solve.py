@@ -441,6 +441,13 @@ def make_optimizer(
         raise ValueError("`method` 'cvt-lloyd' needs the CVT energy.")
     if flip not in FLIP_SCHEDULES:
         raise ValueError(f"`flip` must be one of {FLIP_SCHEDULES}, got {flip!r}.")
+    if flip == "never" and isinstance(energy, CVTEnergy):
+        # measured: Lloyd without flips drove the fan "energy" of the non-Delaunay mesh
+        # negative (experiments/convergence, N = 2000)
+        raise ValueError(
+            "`flip` 'never' cannot be used with the CVT energy: its cells are the dual of "
+            "the Delaunay triangulation, so the mesh must be flipped to Delaunay."
+        )
     if fix_boundary is None:
         # ODT: boundary vertices stay put by default. The ODT energy with sliding boundary
         # vertices is lowered by flattening boundary triangles (their interpolation error

@@ -42,7 +42,16 @@ def run(p: dict) -> dict:
         "predicted_ratio": a,
         "ratio_anisotropic": _extent_ratio(sol.mesh),
         "ratio_isotropic": _extent_ratio(iso.mesh),
+        # the boundary vertices stay at their Euclidean spacing (ODT fixes them), which
+        # in the metric of H is `stretch` times too coarse on the vertical sides: the
+        # minimum sits there, the median describes the interior
         "min_angle_in_metric_deg": float(dm.min_angle(in_metric, degrees=True)),
+        "median_min_angle_in_metric_deg": float(
+            np.median(np.asarray(dm.angles(in_metric, degrees=True)).min(axis=1))
+        ),
+        "median_min_angle_euclidean_deg": float(
+            np.median(np.asarray(dm.angles(sol.mesh, degrees=True)).min(axis=1))
+        ),
         "illegal_edges_for_H": int(dm.count_illegal(sol.mesh, H)),
         "anisotropic": optimize_summary(sol),
         "mesh": mesh_dict(sol.mesh),

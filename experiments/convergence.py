@@ -18,7 +18,8 @@ def run(p: dict) -> dict:
     runs = []
     for energy, methods in (("odt", p["odt_methods"]), ("cvt", p["cvt_methods"])):
         for method in methods:
-            for flip in p["flips"]:
+            # the CVT energy is defined by the Delaunay dual: no run without flips
+            for flip in p["flips"] if energy == "odt" else ["every"]:
                 sol = dm.optimize(
                     mesh,
                     energy,

@@ -207,6 +207,7 @@ def test_vmap_over_meshes_equals_loop():
         ({"max_steps": 0}, "max_steps"),
         ({"flip": "sometimes"}, "flip"),
         ({"memory": "forget"}, "memory"),
+        ({"energy": "cvt", "flip": "never"}, "never"),
         ({"safety": 1.5}, "safety"),
         ({"domain": dm.rectangle(0.0, 0.0, 2.0, 1.0)}, "domain"),
     ],
