@@ -243,6 +243,48 @@ def fig_optimality(smoke, force):
     return fig
 
 
+NEEDS = {
+    "meshes": ["quality"],
+    "voronoi_density": ["density_u"],
+    "convergence": ["convergence"],
+    "min_angle_hist": ["quality"],
+    "lifting": [],
+    "lawson_flip": [],
+    "dt_h": ["anisotropic"],
+    "error_rate": ["interpolation_rate"],
+    "flip_counts": ["flip_counts"],
+    "optimality": ["delaunay_optimality"],
+}
+
+
+def run_missing(names, smoke: bool, force: bool, jobs: int) -> None:
+    """Run the experiments the figures need and lack, `jobs` processes at a time (the
+    cost of a smoke run is compilation, which is single-threaded: processes overlap it)."""
+    import os
+    import subprocess
+    import sys
+    from concurrent.futures import ThreadPoolExecutor
+
+    from experiments._common import results_path
+
+    todo = sorted(
+        {e for n in names for e in NEEDS[n] if force or not results_path(e, smoke).is_file()}
+    )
+    if not todo:
+        return
+
+    def one(name):
+        cmd = [sys.executable, "-m", "experiments", name] + (["--smoke"] if smoke else [])
+        out = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
+        if out.returncode != 0:
+            raise RuntimeError(f"experiment {name} failed:\n{out.stderr[-2000:]}")
+        return out.stdout.strip()
+
+    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+        for line in pool.map(one, todo):
+            print(line)
+
+
 FIGURES = {
     f.__name__.removeprefix("fig_"): f
     for f in (
@@ -268,12 +310,17 @@ def main(argv=None) -> int:
     ap.add_argument("--force", action="store_true", help="rerun experiments that have results")
     ap.add_argument("--only", nargs="+", choices=sorted(FIGURES), help="just these figures")
     ap.add_argument("--out", default=None, help="figure folder (default paper_figures/output/...)")
+    ap.add_argument("--jobs", type=int, default=None, help="experiment processes (default: CPUs)")
     args = ap.parse_args(argv)
+    import os
+
     enable_compilation_cache()
     out = Path(args.out) if args.out else OUT / ("smoke" if args.smoke else "full")
     t0 = time.perf_counter()
-    for name in args.only or FIGURES:
-        path = save_figure(FIGURES[name](args.smoke, args.force), out / f"{name}.png")
+    names = args.only or list(FIGURES)
+    run_missing(names, args.smoke, args.force, args.jobs or os.cpu_count() or 1)
+    for name in names:
+        path = save_figure(FIGURES[name](args.smoke, False), out / f"{name}.png")
         print(f"wrote {path}")
     print(f"{len(args.only or FIGURES)} figures in {time.perf_counter() - t0:.1f} s")
     return 0

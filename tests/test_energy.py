@@ -315,7 +315,9 @@ def test_cvt_check_grads():
 LINEAR = dm.DensityFunction(lambda x: 1.0 + x[0] + 2.0 * x[1])  # rho |x - p|^2 is cubic
 
 
-@pytest.mark.parametrize("n", SIZES)
+@pytest.mark.parametrize(
+    "n", SIZES[:-1] + [pytest.param(SIZES[-1], marks=pytest.mark.slow)]
+)  # 1e4 runs the polygon reference for minutes: -m slow
 @pytest.mark.parametrize("rho", [None, LINEAR], ids=["uniform", "linear"])
 @pytest.mark.parametrize("mode", ["clipped", "interior"])
 def test_cvt_fan_equals_polygon(n, rho, mode):
