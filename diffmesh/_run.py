@@ -7,7 +7,6 @@ import datetime
 import io as _io
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +16,7 @@ from ._config import build_convex, build_density, build_domain
 from ._initial import initial_mesh
 from ._metrics import mesh_quality
 from ._solve import HISTORY_KEYS, Result, optimize
-from .io import _umask, write_mesh
+from .io import atomic_path, write_mesh
 
 
 METRIC_KEYS = (
@@ -46,15 +45,8 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     """Write `text` to a temporary file beside `path`, then rename it into place."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8", newline="") as f:
+        f.write(text)
     return path
 
 

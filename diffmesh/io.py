@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 from pathlib import Path
@@ -79,18 +80,30 @@ def write_mesh(path: str | os.PathLike, mesh: Mesh, *, file_format: str | None =
     out = meshio.Mesh(
         pts3, [("triangle", np.asarray(mesh.triangles, dtype=np.int64))], point_data=point_data
     )
+    if path.suffix.lower() == ".msh" and file_format is None:
+        file_format = "gmsh22"
+    with atomic_path(path) as tmp:
+        meshio.write(tmp, out, file_format=file_format)
+    return path
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike):
+    """A temporary file beside `path` to write into; on a clean exit it gets the mode a
+    plain `open` would give and is renamed onto `path`, otherwise it is removed. A crash
+    never leaves a half-written file at `path`.
+
+    **Yields:** the temporary file's path (same suffix as `path`).
+    """
+    path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)
     try:
-        if path.suffix.lower() == ".msh" and file_format is None:
-            file_format = "gmsh22"
-        meshio.write(tmp, out, file_format=file_format)
+        yield tmp
         os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
-    except BaseException:
+    finally:
         Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def _umask() -> int:
