@@ -209,15 +209,15 @@ class CVTEnergy(AbstractEnergy):
         super().validate(mesh)
         if self.algorithm != "fan" or self.edges is None:
             return
-        covered = float(jnp.sum(signed_areas(mesh.points, mesh.triangles)))
-        if abs(covered - self.domain_area) > 1e-9 * self.domain_area:
+        covered = float(self._covered_area(mesh.points, mesh))
+        if not self._covers(covered):
             raise ValueError(
                 f"`mesh` covers an area of {covered:.12g}, not the domain's "
                 f"{self.domain_area:.12g}: CVTEnergy(algorithm='fan') needs the mesh boundary "
                 "on the domain boundary; use algorithm='polygon' for free sites."
             )
         n_clipped = int(self.clipped_count(mesh))
-        cap = self.clip_capacity or default_clip_capacity(mesh.n_triangles)
+        cap = self._capacity(mesh)
         if n_clipped > cap:
             raise ValueError(
                 f"{n_clipped} triangles of `mesh` have their circumcenter outside the domain, "
@@ -231,17 +231,23 @@ class CVTEnergy(AbstractEnergy):
             return jnp.int32(0)
         return cvt_fan_terms(mesh.points, mesh, self.rho, self.edges, self.degree, None)[0]
 
+    def _capacity(self, mesh: Mesh) -> int:
+        if self.clip_capacity is None:
+            return default_clip_capacity(mesh.n_triangles)
+        return self.clip_capacity
+
+    def _covered_area(self, points, mesh: Mesh):
+        # signed areas sum to the area inside the mesh boundary, inverted triangles or not
+        return jnp.sum(signed_areas(jax.lax.stop_gradient(points), mesh.triangles))
+
+    def _covers(self, covered):
+        return jnp.abs(covered - self.domain_area) <= 1e-9 * self.domain_area
+
     def _fan_ok(self, points, mesh, n_clipped):
         """Whether the fan algorithm's moments are exact: at most `clip_capacity` clipped
         triangles, and the mesh covers $\\Omega$. Where not, the energy is NaN (an
         optimisation then stops with `Result.NONFINITE`; `validate` explains)."""
-        cap = (
-            default_clip_capacity(mesh.n_triangles)
-            if self.clip_capacity is None
-            else self.clip_capacity
-        )
-        covered = jnp.sum(signed_areas(jax.lax.stop_gradient(points), mesh.triangles))
-        return (n_clipped <= cap) & (jnp.abs(covered - self.domain_area) <= 1e-9 * self.domain_area)
+        return (n_clipped <= self._capacity(mesh)) & self._covers(self._covered_area(points, mesh))
 
     def __call__(self, points, mesh):
         points = jnp.asarray(points)
