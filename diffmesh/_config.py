@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import inspect
 import itertools
 import os
 from dataclasses import dataclass, field
@@ -19,7 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from ._domain import Polygon, disk, l_shape, rectangle, square_with_hole, unit_square
-from ._solve import FLIP_SCHEDULES, METHODS
+from ._solve import FLIP_SCHEDULES, METHODS, make_optimizer
 
 
 class ConfigError(ValueError):
@@ -82,21 +83,26 @@ class ConvexConfig:
     scale: float = 10.0
 
 
+# the library's own defaults, so that a config and a direct `optimize` call agree
+_OPT = {k: p.default for k, p in inspect.signature(make_optimizer).parameters.items()}
+
+
 @dataclass
 class SolverConfig:
-    """Energy, method and the options of `diffmesh.optimize`."""
+    """Energy, method and the options of `diffmesh.optimize`; unset options take the
+    library's defaults (`fix_boundary: null` is True for ODT, False for CVT)."""
 
     energy: str = "odt"
     method: str | None = None
     max_steps: int = 300
     rtol: float = 1e-8
-    gtol: float = 0.0
-    xtol: float = 0.0
-    flip: str = "every"
-    flip_every: int = 1
-    memory: str = "reset"
-    fix_boundary: bool = False
-    safety: float = 0.9
+    gtol: float = _OPT["gtol"]
+    xtol: float = _OPT["xtol"]
+    flip: str = _OPT["flip"]
+    flip_every: int = _OPT["flip_every"]
+    memory: str = _OPT["memory"]
+    fix_boundary: bool | None = _OPT["fix_boundary"]
+    safety: float = _OPT["safety"]
     degree: int = 6
     chunk: int = 25
 

@@ -15,7 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 from ._config import build_convex, build_density, build_domain
 from ._initial import initial_mesh
 from ._metrics import mesh_quality
-from ._solve import HISTORY_KEYS, Result, optimize
+from ._solve import HISTORY_KEYS, Result, default_method, optimize
 from .io import atomic_path, write_mesh
 
 
@@ -103,7 +103,7 @@ def run_experiment(cfg: DictConfig, output_dir: str | os.PathLike | None = None,
         progress=progress,
         flip=s.flip,
         flip_every=int(s.flip_every),
-        fix_boundary=bool(s.fix_boundary),
+        fix_boundary=s.fix_boundary,
         memory=s.memory,
         safety=float(s.safety),
         rtol=float(s.rtol),
@@ -115,7 +115,7 @@ def run_experiment(cfg: DictConfig, output_dir: str | os.PathLike | None = None,
     quality = mesh_quality(sol.mesh)
     metrics = {
         "energy": s.energy,
-        "method": s.method or ("odt-fixed-point" if s.energy == "odt" else "cvt-lloyd"),
+        "method": s.method or default_method(s.energy),
         "n_vertices": int(sol.mesh.n_points),
         "n_triangles": int(sol.mesh.n_triangles),
         "iterations": int(sol.n_steps),

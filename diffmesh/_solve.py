@@ -390,6 +390,13 @@ def _jit_run(opt, carry, stop_at):
     return opt.run(carry, stop_at)
 
 
+def default_method(energy) -> str:
+    """The energy's own fixed-point method: `"odt-fixed-point"` for ODT (given as `"odt"`
+    or an `ODTEnergy`), `"cvt-lloyd"` otherwise."""
+    odt = energy == "odt" if isinstance(energy, str) else isinstance(energy, ODTEnergy)
+    return "odt-fixed-point" if odt else "cvt-lloyd"
+
+
 def make_optimizer(
     mesh: Mesh,
     energy="odt",
@@ -432,7 +439,7 @@ def make_optimizer(
             f"`energy` must be 'odt', 'cvt' or an AbstractEnergy, got {type(energy).__name__}."
         )
     if method is None:
-        method = "odt-fixed-point" if isinstance(energy, ODTEnergy) else "cvt-lloyd"
+        method = default_method(energy)
     if method not in METHODS:
         raise ValueError(f"`method` must be one of {METHODS}, got {method!r}.")
     if method == "odt-fixed-point" and not isinstance(energy, ODTEnergy):
