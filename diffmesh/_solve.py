@@ -155,10 +155,6 @@ class Optimizer(eqx.Module):
     # -- pieces ------------------------------------------------------------------------
 
     def _objective(self, y, mesh):
-        # divided by the typical diagonal of the Hessian, 2 |Omega| / N for both energies
-        # (CVT: 2 m_i; ODT: 2 sum |tau| / 3), so that the solver's identity start (and
-        # every restart after a flip) takes a Lloyd-sized step instead of a gradient-sized
-        # one, which is 1 / (2 m_i) ~ N times smaller
         p = project_points(mesh, y, mesh.points, fix_boundary=self.fix_boundary)
         bad = count_inverted(_with_points(mesh, p)) > 0
         if self.flip != "never":
@@ -170,6 +166,10 @@ class Optimizer(eqx.Module):
             trial = _with_points(mesh, jax.lax.stop_gradient(p))
             flipped = jax.lax.cond(bad, lambda m: m, lambda m: self._flip_all(m)[0], trial)
             mesh = _with_points(flipped, p)
+        # divided by the typical diagonal of the Hessian, 2 |Omega| / N for both energies
+        # (CVT: 2 m_i; ODT: 2 sum |tau| / 3), so that the solver's identity start (and
+        # every restart after a flip) takes a Lloyd-sized step instead of a gradient-sized
+        # one, which is 1 / (2 m_i) ~ N times smaller
         e = self.energy(p, mesh) / self.scale
         return jnp.where(bad | ~jnp.isfinite(e), jnp.inf, e), None
 
@@ -187,15 +187,14 @@ class Optimizer(eqx.Module):
     def _flip(self, mesh, k):
         if self.flip == "never":
             return mesh, jnp.int32(0)
-        rtol = jnp.asarray(self.flip_rtol, dtype=mesh.points.dtype)
-        do = self._flip_all
         if self.flip == "every":
-            return do(mesh)
+            return self._flip_all(mesh)
         if self.flip == "interval":
             due = (k + 1) % self.flip_every == 0
         else:  # "violation"
+            rtol = jnp.asarray(self.flip_rtol, dtype=mesh.points.dtype)
             due = _count_illegal(mesh, self.lift, rtol) > 0
-        return jax.lax.cond(due, do, lambda m: (m, jnp.int32(0)), mesh)
+        return jax.lax.cond(due, self._flip_all, lambda m: (m, jnp.int32(0)), mesh)
 
     def _fixed_point_update(self, mesh, e0):
         """`e0`: the energy at `mesh`, already computed for the previous iteration."""

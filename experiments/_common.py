@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
+import diffmesh as dm
 from diffmesh._run import write_text_atomic
 
 
@@ -68,7 +69,7 @@ def optimize_summary(sol, chunk: int | None = None) -> dict:
     """The numbers an experiment keeps of a `Solution`. With the `chunk` the run used,
     the time per iteration excludes the first (compiling) chunk."""
     h = sol.history
-    q = __import__("diffmesh").mesh_quality(sol.mesh)
+    q = dm.mesh_quality(sol.mesh)
     if chunk is not None and sol.n_steps > chunk:
         per = (sol.wall_time_s - sol.compile_time_s) / (sol.n_steps - chunk)
     else:
