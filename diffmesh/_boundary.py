@@ -6,6 +6,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._fast import corner_xy
 from ._mesh import Mesh, VertexKind
 
 
@@ -63,17 +64,14 @@ def feasible_steps(points, triangles, d) -> Float[Array, " n_triangles"]:
     $b = e_1\\times f_2 + f_1\\times e_2$, $c = f_1\\times f_2$ ($e_k$ the edge vectors, $f_k$
     their changes); its smallest positive root bounds the step.
     """
-    p = points[triangles]
-    q = d[triangles]
-    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
-    f1, f2 = q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]
-
-    def cross(u, v):
-        return u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
-
-    a0 = cross(e1, e2)
-    b = cross(e1, f2) + cross(f1, e2)
-    c = cross(f1, f2)
+    # one (T,) array per corner coordinate (see `_fast`)
+    (x0, x1, x2), (y0, y1, y2) = corner_xy(points, triangles)
+    (u0, u1, u2), (v0, v1, v2) = corner_xy(d, triangles)
+    e1x, e1y, e2x, e2y = x1 - x0, y1 - y0, x2 - x0, y2 - y0
+    f1x, f1y, f2x, f2y = u1 - u0, v1 - v0, u2 - u0, v2 - v0
+    a0 = e1x * e2y - e1y * e2x
+    b = (e1x * f2y - e1y * f2x) + (f1x * e2y - f1y * e2x)
+    c = f1x * f2y - f1y * f2x
     disc = b * b - 4.0 * c * a0
     sq = jnp.sqrt(jnp.maximum(disc, 0.0))
     qq = -0.5 * (b + jnp.where(b >= 0, sq, -sq))

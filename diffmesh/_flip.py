@@ -31,8 +31,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Int
 
-from ._functions import AbstractConvexFunction, as_convex_function
-from ._geometry import lifted_orient, orient2d
+from ._fast import compact_indices, corner_xy
+from ._functions import AbstractConvexFunction, SquaredNorm, as_convex_function
+from ._geometry import lifted_orient, lifted_orient_rel, orient2d
 from ._mesh import Mesh
 
 
@@ -69,18 +70,18 @@ def is_illegal(a, b, c, d, lift: AbstractConvexFunction, rtol):
     return (det > rtol * perm) & (o1 > rtol * p1) & (o2 > rtol * p2)
 
 
-def _edge_view(tri, nbr):
-    """For every half-edge $(t, k)$: the quad $a, b, c, d$, the neighbour $s$ and its slot $j$."""
-    T = tri.shape[0]
-    t = jnp.broadcast_to(jnp.arange(T, dtype=jnp.int32)[:, None], (T, 3))
-    s = nbr
-    s_safe = jnp.maximum(s, 0)
-    j = jnp.argmax(nbr[s_safe] == t[:, :, None], axis=-1).astype(jnp.int32)
-    a = tri
-    b = tri[:, _NEXT]
-    c = tri[:, _PREV]
-    d = tri[s_safe, j]
-    return t, s, j, a, b, c, d
+def _opposite(tri, nbr):
+    """For every half-edge $(t, k)$: the neighbour $s$ across it (`-1` on the boundary)
+    and the vertex $d$ of $s$ opposite the shared edge, found as the vertex sum of $s$
+    minus the two shared vertices (one gather of a `(T,)` array instead of the
+    `(T, 3, 3)` neighbour rows)."""
+    total = jnp.sum(tri, axis=1, dtype=tri.dtype)
+    d = total[jnp.maximum(nbr, 0)] - tri[:, _NEXT] - tri[:, _PREV]
+    return nbr, d
+
+
+_SMALL_CAPACITY = 1024
+"""Buffer of the passes of `flip_to_delaunay` that have at most this many candidates."""
 
 
 def default_capacity(n_triangles: int) -> int:
@@ -88,39 +89,74 @@ def default_capacity(n_triangles: int) -> int:
     return int(min(3 * n_triangles, max(1024, n_triangles // 8)))
 
 
+def _illegal_xy(a, b, c, d, lift: AbstractConvexFunction, rtol):
+    """`is_illegal` on points given as `(x, y)` pairs of same-shape arrays (no `(..., 2)`
+    arrays: XLA's CPU loops vectorise over the separate coordinates)."""
+    adx, ady = a[0] - d[0], a[1] - d[1]
+    bdx, bdy = b[0] - d[0], b[1] - d[1]
+    cdx, cdy = c[0] - d[0], c[1] - d[1]
+    if isinstance(lift, SquaredNorm):
+        ha, hb, hc = adx * adx + ady * ady, bdx * bdx + bdy * bdy, cdx * cdx + cdy * cdy
+    else:
+        dv = jnp.stack(d, -1)
+        ha, hb, hc = (lift.bregman(jnp.stack(x, -1), dv) for x in (a, b, c))
+    det, perm = lifted_orient_rel(adx, ady, bdx, bdy, cdx, cdy, ha, hb, hc)
+    # orient(a, b, d) and orient(a, d, c), each relative to its last point (`orient2d`)
+    o1, p1 = adx * bdy, ady * bdx
+    acx, acy = a[0] - c[0], a[1] - c[1]
+    o2, p2 = acx * (d[1] - c[1]), acy * (d[0] - c[0])
+    return (
+        (det > rtol * perm)
+        & (o1 - p1 > rtol * (jnp.abs(o1) + jnp.abs(p1)))
+        & (o2 - p2 > rtol * (jnp.abs(o2) + jnp.abs(p2)))
+    )
+
+
 def _candidates(mesh: Mesh, lift: AbstractConvexFunction, rtol):
-    """The edge view and the `(T, 3)` mask of illegal unconstrained interior edges, each
-    edge counted once (by its lower-index triangle)."""
-    view = _edge_view(mesh.triangles, mesh.neighbors)
-    t, s, _, a, b, c, d = view
-    pts = mesh.points
+    """`(s, d, mask)`: neighbours, opposite vertices and the `(T, 3)` mask of illegal
+    unconstrained interior edges, each edge counted once (by its lower-index triangle)."""
+    tri = mesh.triangles
+    s, d = _opposite(tri, mesh.neighbors)
+    t = jnp.arange(tri.shape[0], dtype=jnp.int32)[:, None]
     owner = (s >= 0) & (t < s) & ~mesh.constrained
-    return view, owner & is_illegal(pts[a], pts[b], pts[c], pts[d], lift, rtol)
+    xs, ys = corner_xy(mesh.points, tri)
+    px, py = mesh.points[:, 0], mesh.points[:, 1]
+    cols = []
+    for k in range(3):
+        i1, i2 = (k + 1) % 3, (k + 2) % 3
+        dk = d[:, k]
+        cols.append(
+            _illegal_xy(
+                (xs[k], ys[k]), (xs[i1], ys[i1]), (xs[i2], ys[i2]), (px[dk], py[dk]), lift, rtol
+            )
+        )
+    return s, d, owner & jnp.stack(cols, axis=-1)
 
 
-def _flip_pass(mesh: Mesh, lift: AbstractConvexFunction, rtol, pass_index, capacity: int):
+def _flip_pass(
+    mesh: Mesh, lift: AbstractConvexFunction, rtol, pass_index, capacity: int, candidates=None
+):
+    """One pass; `candidates`: `_candidates(mesh, lift, rtol)` if already computed."""
     tri = mesh.triangles
     nbr = mesh.neighbors
     con = mesh.constrained
     T = tri.shape[0]
-    (t, s, j, a, b, c, d), cand = _candidates(mesh, lift, rtol)
+    s, d, cand = _candidates(mesh, lift, rtol) if candidates is None else candidates
     cand = cand.reshape(-1)
 
     # Compact the candidates into a fixed-capacity buffer, so that the flip itself costs
     # O(capacity) instead of O(T). Candidates beyond the capacity wait for a later pass.
-    # The k-th candidate is where the running count first reaches k: a cumulative sum
-    # and K binary searches, much cheaper on CPU than `jnp.nonzero(size=K)`'s scatter.
     K = capacity
-    count = jnp.cumsum(cand.astype(jnp.int32))
-    rank = jnp.arange(1, K + 1, dtype=jnp.int32)
-    e = jnp.searchsorted(count, rank, side="left", method="scan").astype(jnp.int32)
-    valid = rank <= count[-1]
+    e, valid, _ = compact_indices(cand, K)
     e = jnp.where(valid, e, 0)
     te = e // 3
     ke = e % 3
     se = jnp.maximum(s.reshape(-1)[e], 0)
-    je = j.reshape(-1)[e]
-    ae, be, ce, de = (x.reshape(-1)[e] for x in (a, b, c, d))
+    je = jnp.argmax(nbr[se] == te[:, None], axis=-1).astype(jnp.int32)  # slot of t in s
+    ae = tri[te, ke]
+    be = tri[te, _NEXT[ke]]
+    ce = tri[te, _PREV[ke]]
+    de = d.reshape(-1)[e]
 
     # Conflict-free batch: each triangle votes for its candidate of smallest
     # (hash, edge id); a candidate wins when both of its triangles vote for it.
@@ -218,7 +254,7 @@ def count_illegal(mesh: Mesh, lift=None, *, rtol: float = DEFAULT_RTOL) -> Int[A
 
 @eqx.filter_jit
 def _count_illegal(mesh, lift, rtol):
-    _, cand = _candidates(mesh, lift, rtol)
+    _, _, cand = _candidates(mesh, lift, rtol)
     return jnp.sum(cand, dtype=jnp.int32)
 
 
@@ -305,16 +341,35 @@ def flip_to_delaunay(
 
 @eqx.filter_jit
 def _flip_loop(mesh, lift, rtol, max_passes, capacity):
+    # each pass flips the candidates found after the previous one, so a mesh that is
+    # already Delaunay (most calls inside an optimisation, once it has settled) costs one
+    # candidate test and no pass
     def cond(carry):
-        _, last, passes, _ = carry
-        return (last > 0) & (passes < max_passes)
+        _, cand, passes, _ = carry
+        return jnp.any(cand[2]) & (passes < max_passes)
+
+    small = min(_SMALL_CAPACITY, capacity)
 
     def body(carry):
-        m, _, passes, total = carry
-        m, n = _flip_pass(m, lift, rtol, passes, capacity)
-        return m, n, passes + 1, total + n
+        m, cand, passes, total = carry
+        if small < capacity:
+            # the usual late pass has a few candidates: a small buffer is much cheaper
+            m, n = jax.lax.cond(
+                jnp.sum(cand[2], dtype=jnp.int32) <= small,
+                lambda m: _flip_pass(m, lift, rtol, passes, small, cand),
+                lambda m: _flip_pass(m, lift, rtol, passes, capacity, cand),
+                m,
+            )
+        else:
+            m, n = _flip_pass(m, lift, rtol, passes, capacity, cand)
+        return m, _candidates(m, lift, rtol), passes + 1, total + n
 
-    init = (mesh, jnp.int32(1), jnp.asarray(0, dtype=max_passes.dtype), jnp.int32(0))
+    init = (
+        mesh,
+        _candidates(mesh, lift, rtol),
+        jnp.asarray(0, dtype=max_passes.dtype),
+        jnp.int32(0),
+    )
     mesh, _, _, total = jax.lax.while_loop(cond, body, init)
     return mesh, total
 

@@ -59,6 +59,12 @@ def lifted_orient(a, b, c, d, ha, hb, hc):
     bdy = b[..., 1] - d[..., 1]
     cdx = c[..., 0] - d[..., 0]
     cdy = c[..., 1] - d[..., 1]
+    return lifted_orient_rel(adx, ady, bdx, bdy, cdx, cdy, ha, hb, hc)
+
+
+def lifted_orient_rel(adx, ady, bdx, bdy, cdx, cdy, ha, hb, hc):
+    """`lifted_orient` from the coordinates relative to $d$ (`adx = a_x - d_x`, ...) and
+    the heights: `(det, permanent)`."""
     m1 = bdy * hc
     m2 = hb * cdy
     m3 = bdx * hc

@@ -203,6 +203,76 @@ class Mesh(eqx.Module):
         )
 
 
+def _hilbert_keys(pts: np.ndarray, bits: int = 16) -> np.ndarray:
+    """Position of every point along a Hilbert curve over its bounding box."""
+    lo = pts.min(axis=0)
+    span = np.maximum(pts.max(axis=0) - lo, np.finfo(np.float64).tiny)
+    q = ((pts - lo) / span * (2**bits - 1)).astype(np.int64)
+    x, y = q[:, 0].copy(), q[:, 1].copy()
+    d = np.zeros(len(pts), dtype=np.int64)
+    s = 1 << (bits - 1)
+    while s > 0:  # one step per bit level (16), vectorised over the points
+        rx = (x & s) > 0
+        ry = (y & s) > 0
+        d += s * s * ((3 * rx) ^ ry)
+        flip = ~ry
+        swap_x = np.where(flip & rx, s - 1 - x, x)
+        swap_y = np.where(flip & rx, s - 1 - y, y)
+        x, y = np.where(flip, swap_y, swap_x), np.where(flip, swap_x, swap_y)
+        s >>= 1
+    return d
+
+
+def spatial_order(mesh: Mesh) -> tuple[Mesh, np.ndarray]:
+    """The same mesh with vertices numbered along a Hilbert curve and triangles sorted by
+    their first vertex, so that the gathers and scatters of every pass touch memory
+    nearly in order (host NumPy, once per optimisation).
+
+    **Returns:** `(mesh, order)` with `mesh.points == original.points[order]`; undo with
+    `restore_order`.
+    """
+    pts = np.asarray(mesh.points)
+    order = np.argsort(_hilbert_keys(pts.astype(np.float64)), kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    tri = rank[np.asarray(mesh.triangles)]
+    t_order = np.argsort(tri.min(axis=1), kind="stable")
+    t_rank = np.empty_like(t_order)
+    t_rank[t_order] = np.arange(t_order.size)
+    nbr = np.asarray(mesh.neighbors)[t_order]
+    nbr = np.where(nbr >= 0, t_rank[np.maximum(nbr, 0)], -1)
+    out = Mesh(
+        points=jnp.asarray(pts[order]),
+        triangles=jnp.asarray(tri[t_order], dtype=jnp.int32),
+        neighbors=jnp.asarray(nbr, dtype=jnp.int32),
+        constrained=jnp.asarray(np.asarray(mesh.constrained)[t_order]),
+        vertex_kind=jnp.asarray(np.asarray(mesh.vertex_kind)[order]),
+        vertex_segment=jnp.asarray(np.asarray(mesh.vertex_segment)[order]),
+        segments=mesh.segments,
+    )
+    return out, order
+
+
+def restore_order(mesh: Mesh, order: np.ndarray) -> Mesh:
+    """Undo `spatial_order` on the vertex numbering (triangle rows keep their order)."""
+    n = order.size
+    pts = np.empty_like(np.asarray(mesh.points))
+    pts[order] = np.asarray(mesh.points)
+    kind = np.empty(n, dtype=np.int32)
+    kind[order] = np.asarray(mesh.vertex_kind)
+    seg = np.empty(n, dtype=np.int32)
+    seg[order] = np.asarray(mesh.vertex_segment)
+    return Mesh(
+        points=jnp.asarray(pts),
+        triangles=jnp.asarray(order[np.asarray(mesh.triangles)], dtype=jnp.int32),
+        neighbors=mesh.neighbors,
+        constrained=mesh.constrained,
+        vertex_kind=jnp.asarray(kind),
+        vertex_segment=jnp.asarray(seg),
+        segments=mesh.segments,
+    )
+
+
 def unique_edges(tri: np.ndarray) -> np.ndarray:
     e = np.concatenate([tri[:, [1, 2]], tri[:, [2, 0]], tri[:, [0, 1]]])
     return np.unique(np.sort(e, axis=1), axis=0)

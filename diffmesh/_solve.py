@@ -43,17 +43,19 @@ import optimistix as optx
 from ._boundary import (
     constrain_displacement,
     feasible_steps,
-    local_spacing,
     max_feasible_step,
     project_points,
 )
 from ._domain import Polygon
 from ._energy._base import AbstractEnergy, CVTEnergy, ODTEnergy
+from ._energy._cvt import cvt_gradient
+from ._energy._odt import _uses_closed_form
+from ._fast import loop_metrics, odt_closed_form_fused
 from ._flip import DEFAULT_RTOL, _count_illegal, _flip_loop, default_capacity
 from ._functions import AbstractConvexFunction, SquaredNorm
 from ._geometry import signed_areas
 from ._mesh import Mesh
-from ._metrics import count_inverted, min_angle
+from ._metrics import count_inverted
 
 
 class Result(enum.IntEnum):
@@ -173,10 +175,52 @@ class Optimizer(eqx.Module):
         e = self.energy(p, mesh) / self.scale
         return jnp.where(bad | ~jnp.isfinite(e), jnp.inf, e), None
 
-    def _grad_norm(self, mesh):
-        e, g = jax.value_and_grad(self.energy)(mesh.points, mesh)
+    def _evaluate(self, mesh, update: bool):
+        """`(energy, projected gradient, fixed-point direction)` at the mesh's points; the
+        direction (the constrained step to the energy's closed-form update) only when
+        `update`, else `None`.
+
+        Fast paths, tested equal to the reference to 1e-12 (tests/test_fast.py): the
+        closed-form ODT energy with fixed boundary vertices (`odt_closed_form_fused`: one
+        pass, one scatter), and the clipped CVT energy by the fan algorithm (one fan for
+        the energy, $2 m_i (p_i - c_i)$ and Lloyd's map). Otherwise: `jax.value_and_grad`
+        of the energy and its `update`.
+        """
+        energy, p = self.energy, mesh.points
+        u = None
+        if self._fast_odt:
+            bnd = jnp.any(mesh.neighbors < 0, axis=1)
+            e, g, u = odt_closed_form_fused(p, mesh.triangles, bnd)
+            e, g = energy.rho.value * e, energy.rho.value * g
+        elif self._fast_cvt:
+            _, mass, centroid, terms = energy.terms(p, mesh)
+            e, g, u = jnp.sum(terms), cvt_gradient(p, mass, centroid), centroid
+        else:
+            e, g = jax.value_and_grad(energy)(p, mesh)
+            if update:
+                u = energy.update(mesh)
         g = constrain_displacement(mesh, g, fix_boundary=self.fix_boundary)
-        return e, jnp.max(jnp.abs(g))
+        if not update:
+            return e, g, None
+        return e, g, constrain_displacement(mesh, u - p, fix_boundary=self.fix_boundary)
+
+    @property
+    def _fast_odt(self) -> bool:
+        # the fused kernel's gradient is exact at interior vertices only
+        return (
+            isinstance(self.energy, ODTEnergy)
+            and _uses_closed_form(self.energy.u, self.energy.rho)
+            and self.fix_boundary
+        )
+
+    @property
+    def _fast_cvt(self) -> bool:
+        # 2 m (p - c) is the gradient at every site when all are free (clipped cells)
+        return (
+            isinstance(self.energy, CVTEnergy)
+            and self.energy.algorithm == "fan"
+            and self.energy.edges is not None
+        )
 
     def _flip_all(self, mesh):
         rtol = jnp.asarray(self.flip_rtol, dtype=mesh.points.dtype)
@@ -196,75 +240,98 @@ class Optimizer(eqx.Module):
             due = _count_illegal(mesh, self.lift, rtol) > 0
         return jax.lax.cond(due, self._flip_all, lambda m: (m, jnp.int32(0)), mesh)
 
-    def _fixed_point_update(self, mesh, e0):
-        """`e0`: the energy at `mesh`, already computed for the previous iteration."""
-        p = mesh.points
-        d = constrain_displacement(
-            mesh, self.energy.update(mesh) - p, fix_boundary=self.fix_boundary
-        )
-        new, alpha, ok = self._limited_descent(mesh, d, e0)
+    def _fixed_point_step(self, c):
+        """One fixed-point iteration from the carry: step along the carried direction,
+        else along the diagonally preconditioned gradient."""
+        mesh, e0, k = c["mesh"], c["energy"], c["k"]
+        keep = (c["gradient"], c["direction"])
+        res = self._step(mesh, c["direction"], e0, k, keep)
 
         def fallback(_):
             # The closed-form update is not always a descent direction (boundary
             # treatment, simultaneous moves); the diagonally preconditioned gradient
             # -g_i / (2 sum|tau| / 3) (the per-vertex Newton step of the ODT energy) is.
-            g = jax.grad(self.energy)(p, mesh)
+            p = mesh.points
             area = jnp.abs(signed_areas(p, mesh.triangles))
             w = (
                 jnp.zeros(p.shape[0], p.dtype)
                 .at[mesh.triangles.reshape(-1)]
                 .add(jnp.repeat(area, 3))
             )
-            dg = -g / (2.0 * jnp.maximum(w, 1e-300) / 3.0)[:, None]
+            dg = -c["gradient"] / (2.0 * jnp.maximum(w, 1e-300) / 3.0)[:, None]
             # interior vertices only: on the boundary the ODT gradient favours
             # collapsing boundary triangles (their area leaves the energy)
             dg = constrain_displacement(mesh, dg, fix_boundary=True)
-            return self._limited_descent(mesh, dg, e0)
+            return self._step(mesh, dg, e0, k, keep)
 
-        new, alpha, ok = jax.lax.cond(ok, lambda _: (new, alpha, ok), fallback, None)
-        return _with_points(mesh, new), alpha
+        return jax.lax.cond(res[-1], lambda _: res, fallback, None)
 
-    def _limited_descent(self, mesh, d, e0):
-        """Step along `d`, cut to keep every triangle valid, backtracked until the
-        energy does not increase. Returns `(points, alpha, accepted)`."""
-        p = mesh.points
+    def _step(self, mesh, d, e0, k, keep):
+        """Step along `d`, cut to keep every triangle valid, flipped to $DT_u$, and
+        backtracked until the energy of the flipped mesh does not increase.
+
+        The acceptance test is on the energy after the flips, the same function of the
+        points (the energy at the $DT_u$ connectivity) that the solver methods minimise;
+        flipping to $DT_u$ only lowers it (``002_37b963742fc69a97.txt`` §2), so a step that
+        lowers the energy at the old connectivity is accepted too.
+
+        **Returns:** `(mesh, n_flips, energy, gradient, direction, alpha, accepted)`, with
+        the input mesh, `e0` and `keep = (gradient, direction)` when no step is accepted.
+        """
+        p, tri = mesh.points, mesh.triangles
         # One vertex heading into a degenerate triangle must not stall all the others:
         # vertices of triangles that would block a step of 1/2 wait this iteration.
-        tri = mesh.triangles
         roots = feasible_steps(p, tri, d)
         blocking = self.safety * roots < 0.5
-        wait = jnp.zeros(p.shape[0], dtype=bool).at[tri.reshape(-1)].max(jnp.repeat(blocking, 3))
-        d = jnp.where(wait[:, None], 0.0, d)
-        amax = max_feasible_step(p, tri, d)
+
+        def wait(_):
+            hit = jnp.where(blocking[:, None], tri, p.shape[0]).reshape(-1)
+            held = jnp.zeros(p.shape[0], dtype=bool).at[hit].set(True, mode="drop")
+            dw = jnp.where(held[:, None], 0.0, d)
+            return dw, max_feasible_step(p, tri, dw)
+
+        d, amax = jax.lax.cond(jnp.any(blocking), wait, lambda _: (d, jnp.min(roots)), None)
         alpha = jnp.minimum(1.0, self.safety * amax)
         slack = 1e-14 * jnp.abs(e0)  # rounding: equal energies are not an increase
 
+        def attempt(a):
+            m = _with_points(
+                mesh, project_points(mesh, p + a * d, p, fix_boundary=self.fix_boundary)
+            )
+            m, n_flips = self._flip(m, k)
+            e, g, dn = self._evaluate(m, update=True)
+            return m, n_flips, e, g, dn
+
         def cond(c):
-            a, e1, it = c
+            a, it, (_, _, e1, _, _) = c
             return ((e1 > e0 + slack) | ~jnp.isfinite(e1)) & (it < 40)
 
         def body(c):
-            a, _, it = c
-            a = 0.5 * a
-            return a, self.energy(p + a * d, mesh), it + 1
+            a, it, _ = c
+            return 0.5 * a, it + 1, attempt(0.5 * a)
 
-        alpha, e1, _ = jax.lax.while_loop(cond, body, (alpha, self.energy(p + alpha * d, mesh), 0))
+        alpha, _, out = jax.lax.while_loop(cond, body, (alpha, 0, attempt(alpha)))
+        m, n_flips, e1, g1, d1 = out
         ok = (e1 <= e0 + slack) & jnp.isfinite(e1) & (alpha >= 1e-6)
-        alpha = jnp.where(ok, alpha, 0.0)
-        new = project_points(mesh, p + alpha * d, p, fix_boundary=self.fix_boundary)
-        return new, alpha, ok
+        keep = (mesh, jnp.int32(0), e0) + tuple(keep)
+        m, n_flips, e1, g1, d1 = jax.tree.map(
+            lambda new, old: jnp.where(ok, new, old), (m, n_flips, e1, g1, d1), keep
+        )
+        return m, n_flips, e1, g1, d1, jnp.where(ok, alpha, 0.0), ok
 
     # -- the loop ----------------------------------------------------------------------
 
     def init(self, mesh: Mesh):
         """The loop carry for a mesh (energy, history buffers, solver state)."""
         dtype = mesh.points.dtype
-        e, gn = self._grad_norm(mesh)
+        fixed_point = self.solver is None
+        e, g, d = self._evaluate(mesh, update=fixed_point)
+        ang, n_inv, _ = loop_metrics(mesh.points, mesh.triangles, jnp.zeros(mesh.n_points, dtype))
         hist = {k: jnp.zeros(self.max_steps + 1, dtype=dtype) for k in HISTORY_KEYS}
         hist["energy"] = hist["energy"].at[0].set(e)
-        hist["grad_norm"] = hist["grad_norm"].at[0].set(gn)
-        hist["min_angle_deg"] = hist["min_angle_deg"].at[0].set(min_angle(mesh, degrees=True))
-        hist["n_inverted"] = hist["n_inverted"].at[0].set(count_inverted(mesh).astype(dtype))
+        hist["grad_norm"] = hist["grad_norm"].at[0].set(jnp.max(jnp.abs(g)))
+        hist["min_angle_deg"] = hist["min_angle_deg"].at[0].set(ang)
+        hist["n_inverted"] = hist["n_inverted"].at[0].set(n_inv.astype(dtype))
         state = self._solver_init(mesh.points, mesh)
         return dict(
             mesh=mesh,
@@ -274,6 +341,10 @@ class Optimizer(eqx.Module):
             done=jnp.asarray(False),
             result=jnp.int32(Result.MAX_STEPS_REACHED),
             energy=e,
+            # fixed-point methods carry the gradient and the next direction, computed in
+            # the same pass as the energy at the end of the previous iteration
+            gradient=g if fixed_point else None,
+            direction=d,
             stuck=jnp.int32(0),
             hist=hist,
         )
@@ -293,8 +364,9 @@ class Optimizer(eqx.Module):
     def _body(self, c):
         mesh, k = c["mesh"], c["k"]
         old = mesh.points
+        reset = jnp.asarray(False)
         if self.solver is None:
-            mesh, alpha = self._fixed_point_update(mesh, c["energy"])
+            mesh, n_flips, e, g, direction, alpha, _ = self._fixed_point_step(c)
             y, state = mesh.points, None
         else:
             static = eqx.partition(self._full_solver_init(c["y"], mesh), eqx.is_array)[1]
@@ -303,16 +375,15 @@ class Optimizer(eqx.Module):
             state = eqx.filter(full, eqx.is_array)
             mesh = _with_points(mesh, project_points(mesh, y, old, fix_boundary=self.fix_boundary))
             alpha = jnp.asarray(1.0, old.dtype)
+            mesh, n_flips = self._flip(mesh, k)
+            if self.memory == "reset":
+                reset = n_flips > 0
+                state = jax.lax.cond(reset, lambda: self._solver_init(y, mesh), lambda: state)
+            e, g, direction = self._evaluate(mesh, update=False)
         moved = jnp.max(jnp.abs(mesh.points - old)) > 0
-        mesh, n_flips = self._flip(mesh, k)
-        reset = jnp.asarray(False)
-        if self.solver is not None and self.memory == "reset":
-            reset = n_flips > 0
-            state = jax.lax.cond(reset, lambda: self._solver_init(y, mesh), lambda: state)
-
-        e, gn = self._grad_norm(mesh)
-        disp = jnp.linalg.norm(mesh.points - old, axis=-1) / local_spacing(mesh)
-        max_disp = jnp.max(disp)
+        gn = jnp.max(jnp.abs(g))
+        disp = jnp.linalg.norm(mesh.points - old, axis=-1)
+        ang, n_inv, max_disp = loop_metrics(mesh.points, mesh.triangles, disp)
         finite = jnp.isfinite(e)
         rel = jnp.abs(c["energy"] - e) / jnp.maximum(jnp.abs(e), 1e-300)
         converged = moved & ((rel <= self.rtol) | (max_disp <= self.xtol)) | (gn <= self.gtol)
@@ -332,8 +403,8 @@ class Optimizer(eqx.Module):
             grad_norm=gn,
             max_displacement=max_disp,
             flips=n_flips.astype(e.dtype),
-            min_angle_deg=min_angle(mesh, degrees=True),
-            n_inverted=count_inverted(mesh).astype(e.dtype),
+            min_angle_deg=ang,
+            n_inverted=n_inv.astype(e.dtype),
             step_size=alpha,
             reset=reset.astype(e.dtype),
         )
@@ -358,6 +429,8 @@ class Optimizer(eqx.Module):
             done=done,
             result=result,
             energy=jnp.where(finite, e, c["energy"]),
+            gradient=g if self.solver is None else None,
+            direction=direction,
             stuck=stuck,
             hist=hist,
         )

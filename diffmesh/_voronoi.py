@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from ._fast import compact_indices, corner_xy, scatter_columns
 from ._geometry import circumcenters
 from ._mesh import Mesh
 from ._quadrature import triangle_quadrature
@@ -256,6 +257,55 @@ def _triangle_moments(a, b, c, rho, degree):
     )
 
 
+_NEXT3 = np.array([1, 2, 0])
+_PREV3 = np.array([2, 0, 1])
+
+
+def _clip_segments(ux, uy, wx, wy, a, b):
+    """Clip closed chains of segments `(u -> w)` (one chain per row of the leading axes,
+    segments on the last axis) to the half-plane left of the line `a -> b`.
+
+    A chain bounding a convex polygon (of either orientation) leaves the half-plane at
+    most once and re-enters at most once, so the clipped chain is every segment cut to
+    the half-plane (segments wholly outside collapse to a point) plus one closing
+    segment from the exit point to the entry point. No compaction and no scatter (the
+    Sutherland-Hodgman `_clip` needs both); fan integrals over the chain are unchanged
+    by its degenerate segments. Returns the chains with one more segment each.
+    """
+    ex, ey = b[0] - a[0], b[1] - a[1]
+    su = ex * (uy - a[1]) - ey * (ux - a[0])
+    sw = ex * (wy - a[1]) - ey * (wx - a[0])
+    uin, win = su >= 0, sw >= 0
+    crosses = uin != win
+    t = su / jnp.where(crosses, su - sw, 1.0)
+    hx, hy = ux + t * (wx - ux), uy + t * (wy - uy)
+    nux = jnp.where(uin, ux, jnp.where(win, hx, ux))
+    nuy = jnp.where(uin, uy, jnp.where(win, hy, uy))
+    nwx = jnp.where(win, wx, jnp.where(uin, hx, ux))
+    nwy = jnp.where(win, wy, jnp.where(uin, hy, uy))
+    leave, enter = uin & ~win, ~uin & win
+    zero = jnp.zeros_like(hx)
+    close = (
+        jnp.sum(jnp.where(leave, hx, zero), -1, keepdims=True),
+        jnp.sum(jnp.where(leave, hy, zero), -1, keepdims=True),
+        jnp.sum(jnp.where(enter, hx, zero), -1, keepdims=True),
+        jnp.sum(jnp.where(enter, hy, zero), -1, keepdims=True),
+    )
+    has = jnp.any(leave, axis=-1, keepdims=True)
+    # no crossing: a degenerate closing segment at the chain's first point
+    cx0 = jnp.where(has, close[0], ux[..., :1])
+    cy0 = jnp.where(has, close[1], uy[..., :1])
+    cx1 = jnp.where(has, close[2], ux[..., :1])
+    cy1 = jnp.where(has, close[3], uy[..., :1])
+    cat = jnp.concatenate
+    return (
+        cat([nux, cx0], -1),
+        cat([nuy, cy0], -1),
+        cat([nwx, cx1], -1),
+        cat([nwy, cy1], -1),
+    )
+
+
 def fan_moments(
     points: Float[Array, "n_points 2"],
     triangles: Int[Array, "n_triangles 3"],
@@ -297,56 +347,56 @@ def fan_moments(
     """
     N = points.shape[0]
     T = triangles.shape[0]
-    # corners on the leading axis, (3, T): XLA's CPU loops vectorise over triangles
-    X = points[:, 0][triangles.T]
-    Y = points[:, 1][triangles.T]
-    e1x, e1y, e2x, e2y = X[1] - X[0], Y[1] - Y[0], X[2] - X[0], Y[2] - Y[0]
+    # one (T,) array per corner coordinate: XLA's CPU loops vectorise over triangles
+    # (a (3, T) layout with rolls across corners fused into loops that did not)
+    xs, ys = corner_xy(points, triangles)
+    e1x, e1y, e2x, e2y = xs[1] - xs[0], ys[1] - ys[0], xs[2] - xs[0], ys[2] - ys[0]
     l1 = e1x * e1x + e1y * e1y
     l2 = e2x * e2x + e2y * e2y
     two_cross = 2.0 * (e1x * e2y - e1y * e2x)
-    ccx = X[0] + (e2y * l1 - e1y * l2) / two_cross  # circumcenter, as in `circumcenters`
-    ccy = Y[0] + (e1x * l2 - e2x * l1) / two_cross
-    cx = jnp.broadcast_to(ccx, X.shape)
-    cy = jnp.broadcast_to(ccy, X.shape)
-    nx, ny = 0.5 * (X + jnp.roll(X, -1, axis=0)), 0.5 * (Y + jnp.roll(Y, -1, axis=0))
-    qx, qy = 0.5 * (X + jnp.roll(X, 1, axis=0)), 0.5 * (Y + jnp.roll(Y, 1, axis=0))
-    # two pieces per corner: (p, m_next, c) and (p, c, m_prev)
-    m1, (f1x, f1y), s1 = _triangle_moments((X, Y), (nx, ny), (cx, cy), rho, degree)
-    m2, (f2x, f2y), s2 = _triangle_moments((X, Y), (cx, cy), (qx, qy), rho, degree)
-    vals = jnp.stack([m1 + m2, f1x + f2x, f1y + f2y, s1 + s2], axis=-1)  # (3, T, 4)
-    owner = triangles.T
+    ccx = xs[0] + (e2y * l1 - e1y * l2) / two_cross  # circumcenter, as in `circumcenters`
+    ccy = ys[0] + (e1x * l2 - e2x * l1) / two_cross
+    outside = None
+    if edges is not None:
+        a_e = edges[:, 0]
+        d_e = edges[:, 1] - edges[:, 0]
+        for k in range(edges.shape[0]):
+            side = d_e[k, 0] * (ccy - a_e[k, 1]) - d_e[k, 1] * (ccx - a_e[k, 0])
+            outside = side < 0 if outside is None else outside | (side < 0)
+    cols = [[], [], [], []]  # mass, first x, first y, second; one (T,) array per corner
+    for k in range(3):
+        p = (xs[k], ys[k])
+        nxt = (0.5 * (xs[k] + xs[(k + 1) % 3]), 0.5 * (ys[k] + ys[(k + 1) % 3]))
+        prv = (0.5 * (xs[k] + xs[(k + 2) % 3]), 0.5 * (ys[k] + ys[(k + 2) % 3]))
+        # two pieces per corner: (p, m_next, c) and (p, c, m_prev)
+        m1, (f1x, f1y), s1 = _triangle_moments(p, nxt, (ccx, ccy), rho, degree)
+        m2, (f2x, f2y), s2 = _triangle_moments(p, (ccx, ccy), prv, rho, degree)
+        for col, v in zip(cols, (m1 + m2, f1x + f2x, f1y + f2y, s1 + s2), strict=True):
+            # clipped triangles contribute through the compacted pass below instead
+            col.append(v if outside is None else jnp.where(outside, 0.0, v))
+    out = scatter_columns(cols, triangles, N)
     n_clipped = jnp.int32(0)
     if edges is not None:
         K = default_clip_capacity(T) if capacity is None else min(int(capacity), T)
-        a_e = edges[:, 0]
-        d_e = edges[:, 1] - edges[:, 0]
-        side = d_e[None, :, 0] * (ccy[:, None] - a_e[None, :, 1]) - d_e[None, :, 1] * (
-            ccx[:, None] - a_e[None, :, 0]
-        )
-        outside = jnp.any(side < 0, axis=1)
-        rank = jnp.cumsum(outside.astype(jnp.int32))
-        n_clipped = rank[-1]
-        idx = jnp.searchsorted(rank, jnp.arange(1, K + 1, dtype=rank.dtype))  # T: unused
+        idx, used, n_clipped = compact_indices(outside, K)  # idx T: unused slot
         safe = jnp.minimum(idx, T - 1)
-        P = jnp.stack([X[:, safe].T, Y[:, safe].T], axis=-1)  # (K, 3, 2)
-        Cs = jnp.broadcast_to(jnp.stack([ccx[safe], ccy[safe]], -1)[:, None, :], P.shape)
-        Mn = jnp.stack([nx[:, safe].T, ny[:, safe].T], axis=-1)
-        Mp = jnp.stack([qx[:, safe].T, qy[:, safe].T], axis=-1)
-        polys = jnp.stack(
-            [jnp.stack([P, Mn, Cs], axis=2), jnp.stack([P, Cs, Mp], axis=2)], axis=2
-        ).reshape(-1, 3, 2)  # (K * 3 * 2, 3, 2)
+        X = jnp.stack([x[safe] for x in xs])  # (3, K)
+        Y = jnp.stack([y[safe] for y in ys])
+        cx, cy = jnp.broadcast_to(ccx[safe], X.shape), jnp.broadcast_to(ccy[safe], X.shape)
+        nx, ny = 0.5 * (X + X[_NEXT3]), 0.5 * (Y + Y[_NEXT3])
+        qx, qy = 0.5 * (X + X[_PREV3]), 0.5 * (Y + Y[_PREV3])
+        # the 2 pieces of every corner as closed chains of 3 segments, (3, K, 2, 3)
+        vx = jnp.stack([jnp.stack([X, nx, cx], -1), jnp.stack([X, cx, qx], -1)], 2)
+        vy = jnp.stack([jnp.stack([Y, ny, cy], -1), jnp.stack([Y, cy, qy], -1)], 2)
+        seg = (vx, vy, jnp.roll(vx, -1, axis=-1), jnp.roll(vy, -1, axis=-1))
         for e in range(edges.shape[0]):
-            polys = jax.vmap(_clip, in_axes=(0, None, None))(polys, edges[e, 0], edges[e, 1])
-        a0 = jnp.broadcast_to(jnp.repeat(P.reshape(-1, 2), 2, axis=0)[:, None, :], polys.shape)
-        nxt = jnp.roll(polys, -1, axis=1)
-        km, (kfx, kfy), ks = _triangle_moments(
-            (a0[..., 0], a0[..., 1]),
-            (polys[..., 0], polys[..., 1]),
-            (nxt[..., 0], nxt[..., 1]),
-            rho,
-            degree,
-        )
-        kv = jnp.stack([km, kfx, kfy, ks], axis=-1).sum(1).reshape(K, 3, 2, 4).sum(2)
-        vals = vals.at[:, idx].set(jnp.swapaxes(kv, 0, 1), mode="drop")
-    out = jax.ops.segment_sum(vals.reshape(-1, 4), owner.reshape(-1), num_segments=N)
+            seg = _clip_segments(*seg, edges[e, 0], edges[e, 1])
+        ux, uy, wx, wy = seg
+        ax = jnp.broadcast_to(X[:, :, None, None], ux.shape)
+        ay = jnp.broadcast_to(Y[:, :, None, None], ux.shape)
+        km, (kfx, kfy), ks = _triangle_moments((ax, ay), (ux, uy), (wx, wy), rho, degree)
+        kv = jnp.stack([km, kfx, kfy, ks], axis=-1).sum(axis=(2, 3))  # (3, K, 4)
+        kv = jnp.where(used[None, :, None], kv, 0.0)
+        owner = triangles[safe].T  # (3, K)
+        out = out + jax.ops.segment_sum(kv.reshape(-1, 4), owner.reshape(-1), num_segments=N)
     return out[:, 0], out[:, 1:3], out[:, 3], n_clipped
