@@ -48,6 +48,10 @@ from ._energy._odt import (
     odt_gradient as odt_gradient,
     odt_update as odt_update,
 )
+from ._fast import (
+    loop_metrics as loop_metrics,
+    odt_closed_form_fused as odt_closed_form_fused,
+)
 from ._flip import (
     DEFAULT_RTOL as DEFAULT_RTOL,
     count_illegal as count_illegal,
@@ -72,7 +76,13 @@ from ._geometry import (
 from ._hull import convex_hull as convex_hull
 from ._implicit import jaxopt_minimize as jaxopt_minimize, optimized_points as optimized_points
 from ._initial import boundary_points as boundary_points, initial_mesh as initial_mesh
-from ._mesh import Mesh as Mesh, VertexKind as VertexKind, check_mesh as check_mesh
+from ._mesh import (
+    Mesh as Mesh,
+    VertexKind as VertexKind,
+    check_mesh as check_mesh,
+    restore_order as restore_order,
+    spatial_order as spatial_order,
+)
 from ._metrics import (
     angles as angles,
     circumradii as circumradii,
@@ -91,6 +101,7 @@ from ._metrics import (
     weighted_edge_sum as weighted_edge_sum,
 )
 from ._quadrature import integrate as integrate, triangle_quadrature as triangle_quadrature
+from ._shard import device_mesh as device_mesh, shard_mesh as shard_mesh
 from ._solve import (
     Optimizer as Optimizer,
     Result as Result,

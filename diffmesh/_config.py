@@ -103,6 +103,7 @@ class SolverConfig:
     memory: str = _OPT["memory"]
     fix_boundary: bool | None = _OPT["fix_boundary"]
     safety: float = _OPT["safety"]
+    fast: bool = _OPT["fast"]
     degree: int = 6
     chunk: int = 25
 

@@ -38,14 +38,16 @@ def scatter_columns(columns, triangles, n_points: int):
     column `c` at corner `k` (or one `(T,)` array for all three corners). Returns
     `(n_points, n_columns)`.
 
-    One `(T, C)` block per corner, added by three chained scatters: measured at
-    N = 1e5 this is faster than one scatter of the concatenated `(3T, C)` block, whose
-    concatenation XLA evaluates inside the producer loop.
+    One block per corner, added by three chained scatters, each block stacked along
+    its leading axis and transposed: XLA evaluates a concatenation along the minor axis
+    inside the producer loop, one branch per element (measured at N = 1e5 for the fan
+    moments: 20 ms with one concatenated `(3T, 4)` block, 15 ms with `(T, 4)` blocks
+    stacked on the last axis, 12 ms like this).
     """
     out = jnp.zeros((n_points, len(columns)), dtype=jnp.result_type(*jax.tree.leaves(columns)))
     for k in range(3):
-        block = jnp.stack([col[k] if isinstance(col, tuple | list) else col for col in columns], -1)
-        out = out.at[triangles[:, k]].add(block)
+        block = jnp.stack([col[k] if isinstance(col, tuple | list) else col for col in columns])
+        out = out.at[triangles[:, k]].add(block.T)
     return out
 
 

@@ -109,6 +109,7 @@ def run_experiment(cfg: DictConfig, output_dir: str | os.PathLike | None = None,
         rtol=float(s.rtol),
         gtol=float(s.gtol),
         xtol=float(s.xtol),
+        fast=bool(s.fast),
         degree=int(s.degree),
     )
     h = sol.history

@@ -54,7 +54,7 @@ from ._fast import loop_metrics, odt_closed_form_fused
 from ._flip import DEFAULT_RTOL, _count_illegal, _flip_loop, default_capacity
 from ._functions import AbstractConvexFunction, SquaredNorm
 from ._geometry import signed_areas
-from ._mesh import Mesh
+from ._mesh import Mesh, restore_order, spatial_order
 from ._metrics import count_inverted
 
 
@@ -147,6 +147,7 @@ class Optimizer(eqx.Module):
     fix_boundary: bool = eqx.field(static=True)
     memory: str = eqx.field(static=True)
     capacity: int = eqx.field(static=True)
+    fast: bool = eqx.field(static=True)
     safety: float
     scale: float
     rtol: float
@@ -208,7 +209,8 @@ class Optimizer(eqx.Module):
     def _fast_odt(self) -> bool:
         # the fused kernel's gradient is exact at interior vertices only
         return (
-            isinstance(self.energy, ODTEnergy)
+            self.fast
+            and isinstance(self.energy, ODTEnergy)
             and _uses_closed_form(self.energy.u, self.energy.rho)
             and self.fix_boundary
         )
@@ -217,7 +219,8 @@ class Optimizer(eqx.Module):
     def _fast_cvt(self) -> bool:
         # 2 m (p - c) is the gradient at every site when all are free (clipped cells)
         return (
-            isinstance(self.energy, CVTEnergy)
+            self.fast
+            and isinstance(self.energy, CVTEnergy)
             and self.energy.algorithm == "fan"
             and self.energy.edges is not None
         )
@@ -242,12 +245,15 @@ class Optimizer(eqx.Module):
 
     def _fixed_point_step(self, c):
         """One fixed-point iteration from the carry: step along the carried direction,
-        else along the diagonally preconditioned gradient."""
+        else along the diagonally preconditioned gradient.
+
+        Both tries are one `lax.while_loop` around a single `_step`, so the flip loop
+        and the energy evaluation appear once in the compiled program (compile time).
+        """
         mesh, e0, k = c["mesh"], c["energy"], c["k"]
         keep = (c["gradient"], c["direction"])
-        res = self._step(mesh, c["direction"], e0, k, keep)
 
-        def fallback(_):
+        def preconditioned_gradient():
             # The closed-form update is not always a descent direction (boundary
             # treatment, simultaneous moves); the diagonally preconditioned gradient
             # -g_i / (2 sum|tau| / 3) (the per-vertex Newton step of the ODT energy) is.
@@ -261,10 +267,18 @@ class Optimizer(eqx.Module):
             dg = -c["gradient"] / (2.0 * jnp.maximum(w, 1e-300) / 3.0)[:, None]
             # interior vertices only: on the boundary the ODT gradient favours
             # collapsing boundary triangles (their area leaves the energy)
-            dg = constrain_displacement(mesh, dg, fix_boundary=True)
-            return self._step(mesh, dg, e0, k, keep)
+            return constrain_displacement(mesh, dg, fix_boundary=True)
 
-        return jax.lax.cond(res[-1], lambda _: res, fallback, None)
+        def body(state):
+            tries, _ = state
+            d = jax.lax.cond(tries == 0, lambda: c["direction"], preconditioned_gradient)
+            return tries + 1, self._step(mesh, d, e0, k, keep)
+
+        rejected = (mesh, jnp.int32(0), e0) + keep + (jnp.zeros_like(e0), jnp.asarray(False))
+        _, res = jax.lax.while_loop(
+            lambda s: (s[0] < 2) & ~s[1][-1], body, (jnp.int32(0), rejected)
+        )
+        return res
 
     def _step(self, mesh, d, e0, k, keep):
         """Step along `d`, cut to keep every triangle valid, flipped to $DT_u$, and
@@ -304,13 +318,17 @@ class Optimizer(eqx.Module):
 
         def cond(c):
             a, it, (_, _, e1, _, _) = c
-            return ((e1 > e0 + slack) | ~jnp.isfinite(e1)) & (it < 40)
+            return ((e1 > e0 + slack) | ~jnp.isfinite(e1)) & (it < 41)
 
         def body(c):
             a, it, _ = c
-            return 0.5 * a, it + 1, attempt(0.5 * a)
+            # the first pass tries alpha itself, then halves: one `attempt` in the
+            # program, not two
+            a = jnp.where(it == 0, a, 0.5 * a)
+            return a, it + 1, attempt(a)
 
-        alpha, _, out = jax.lax.while_loop(cond, body, (alpha, 0, attempt(alpha)))
+        never = (mesh, jnp.int32(0), jnp.asarray(jnp.inf, e0.dtype)) + tuple(keep)
+        alpha, _, out = jax.lax.while_loop(cond, body, (alpha, 0, never))
         m, n_flips, e1, g1, d1 = out
         ok = (e1 <= e0 + slack) & jnp.isfinite(e1) & (alpha >= 1e-6)
         keep = (mesh, jnp.int32(0), e0) + tuple(keep)
@@ -489,6 +507,7 @@ def make_optimizer(
     max_degree: int = 16,
     degree: int = 6,
     capacity: int | None = None,
+    fast: bool = True,
 ) -> Optimizer:
     """Validate the arguments of `optimize` and build the `Optimizer` (see `optimize`)."""
     if isinstance(energy, str):
@@ -564,6 +583,7 @@ def make_optimizer(
         fix_boundary=fix_boundary,
         memory=memory,
         capacity=default_capacity(mesh.n_triangles) if capacity is None else capacity,
+        fast=bool(fast),
         safety=safety,
         scale=float(
             2.0 * jnp.sum(jnp.abs(signed_areas(mesh.points, mesh.triangles))) / mesh.n_points
@@ -586,6 +606,7 @@ def optimize(
     domain: Polygon | None = None,
     chunk: int | None = None,
     progress: Callable[[int, float], None] | None = None,
+    reorder: bool | None = None,
     **options,
 ) -> Solution:
     """Optimise the vertex positions and the connectivity of `mesh` for an energy.
@@ -603,18 +624,30 @@ def optimize(
     - `domain`: the `Polygon`; the mesh's boundary must lie on it.
     - `chunk`: iterations per compiled call (progress granularity; default all).
     - `progress`: optional callback `progress(n_steps, energy)` after each chunk.
+    - `reorder`: renumber the vertices along a Hilbert curve for the run
+      (`spatial_order`; memory-local gathers and scatters, measured 5-15 % faster per
+      iteration at N = 1e5) and number them back in the returned mesh. Default (`None`):
+      on for `ODTEnergy` and `CVTEnergy`, whose values do not depend on the numbering;
+      off for other energies, which may hold per-vertex data.
     - `options`: `flip` (`"every"`, `"interval"`, `"violation"`, `"never"`),
       `flip_every`, `fix_boundary` (default: `True` for ODT, `False` for CVT; see
       `make_optimizer`), `memory` (`"keep"`, default, or `"reset"`), `safety` (fraction of
       the largest non-inverting step), `rtol` (relative energy change), `gtol`
       (max-norm of the projected gradient), `xtol` (max displacement / local edge
-      length), `max_degree`, `degree`, `capacity`.
+      length), `max_degree`, `degree`, `capacity`, `fast` (default `True`: the fused
+      single-pass kernels where they apply, see `Optimizer._evaluate`; `False`: autodiff
+      and the energy's own `update` everywhere, the reference they are tested against).
 
     **Returns:** a `Solution`.
     """
     opt = make_optimizer(
         mesh, energy, method, max_steps=max_steps, rho=rho, u=u, domain=domain, **options
     )
+    if reorder is None:
+        reorder = isinstance(opt.energy, ODTEnergy | CVTEnergy)
+    order = None
+    if reorder:
+        mesh, order = spatial_order(mesh)
     if chunk is None:
         chunk = max_steps
     if not isinstance(chunk, int) or chunk < 1:
@@ -634,8 +667,9 @@ def optimize(
     wall = compile_and_first + (time.perf_counter() - t1)
     n = int(carry["k"])
     hist = {k: np.asarray(v[: n + 1]) for k, v in carry["hist"].items()}
+    final = carry["mesh"] if order is None else restore_order(carry["mesh"], order)
     return Solution(
-        mesh=carry["mesh"],
+        mesh=final,
         result=int(carry["result"]),
         n_steps=n,
         history=hist,

@@ -378,25 +378,48 @@ def fan_moments(
     n_clipped = jnp.int32(0)
     if edges is not None:
         K = default_clip_capacity(T) if capacity is None else min(int(capacity), T)
-        idx, used, n_clipped = compact_indices(outside, K)  # idx T: unused slot
-        safe = jnp.minimum(idx, T - 1)
-        X = jnp.stack([x[safe] for x in xs])  # (3, K)
-        Y = jnp.stack([y[safe] for y in ys])
-        cx, cy = jnp.broadcast_to(ccx[safe], X.shape), jnp.broadcast_to(ccy[safe], X.shape)
-        nx, ny = 0.5 * (X + X[_NEXT3]), 0.5 * (Y + Y[_NEXT3])
-        qx, qy = 0.5 * (X + X[_PREV3]), 0.5 * (Y + Y[_PREV3])
-        # the 2 pieces of every corner as closed chains of 3 segments, (3, K, 2, 3)
-        vx = jnp.stack([jnp.stack([X, nx, cx], -1), jnp.stack([X, cx, qx], -1)], 2)
-        vy = jnp.stack([jnp.stack([Y, ny, cy], -1), jnp.stack([Y, cy, qy], -1)], 2)
-        seg = (vx, vy, jnp.roll(vx, -1, axis=-1), jnp.roll(vy, -1, axis=-1))
-        for e in range(edges.shape[0]):
-            seg = _clip_segments(*seg, edges[e, 0], edges[e, 1])
-        ux, uy, wx, wy = seg
-        ax = jnp.broadcast_to(X[:, :, None, None], ux.shape)
-        ay = jnp.broadcast_to(Y[:, :, None, None], ux.shape)
-        km, (kfx, kfy), ks = _triangle_moments((ax, ay), (ux, uy), (wx, wy), rho, degree)
-        kv = jnp.stack([km, kfx, kfy, ks], axis=-1).sum(axis=(2, 3))  # (3, K, 4)
-        kv = jnp.where(used[None, :, None], kv, 0.0)
-        owner = triangles[safe].T  # (3, K)
-        out = out + jax.ops.segment_sum(kv.reshape(-1, 4), owner.reshape(-1), num_segments=N)
+        n_clipped = jnp.sum(outside, dtype=jnp.int32)
+
+        def clipped(size):
+            def f(out):
+                return _clipped_moments(
+                    xs, ys, ccx, ccy, outside, triangles, edges, rho, degree, size, out
+                )
+
+            return f
+
+        # about 0.35 sqrt(T) triangles are clipped in a uniform mesh of a square: a
+        # buffer of sqrt(T) serves nearly every call, the full capacity the others
+        small = min(K, max(64, int(np.ceil(np.sqrt(T)))))
+        if small < K:
+            out = jax.lax.cond(n_clipped <= small, clipped(small), clipped(K), out)
+        else:
+            out = clipped(K)(out)
     return out[:, 0], out[:, 1:3], out[:, 3], n_clipped
+
+
+def _clipped_moments(xs, ys, ccx, ccy, outside, triangles, edges, rho, degree, size, out):
+    """`out` plus the fan moments of the (at most `size`) triangles whose circumcenter
+    is outside $\\Omega$, their pieces clipped to $\\Omega$, summed to the vertices."""
+    T = triangles.shape[0]
+    idx, used, _ = compact_indices(outside, size)  # idx T: unused slot
+    safe = jnp.minimum(idx, T - 1)
+    X = jnp.stack([x[safe] for x in xs])  # (3, size)
+    Y = jnp.stack([y[safe] for y in ys])
+    cx, cy = jnp.broadcast_to(ccx[safe], X.shape), jnp.broadcast_to(ccy[safe], X.shape)
+    nx, ny = 0.5 * (X + X[_NEXT3]), 0.5 * (Y + Y[_NEXT3])
+    qx, qy = 0.5 * (X + X[_PREV3]), 0.5 * (Y + Y[_PREV3])
+    # the 2 pieces of every corner as closed chains of 3 segments, (3, size, 2, 3)
+    vx = jnp.stack([jnp.stack([X, nx, cx], -1), jnp.stack([X, cx, qx], -1)], 2)
+    vy = jnp.stack([jnp.stack([Y, ny, cy], -1), jnp.stack([Y, cy, qy], -1)], 2)
+    seg = (vx, vy, jnp.roll(vx, -1, axis=-1), jnp.roll(vy, -1, axis=-1))
+    for e in range(edges.shape[0]):
+        seg = _clip_segments(*seg, edges[e, 0], edges[e, 1])
+    ux, uy, wx, wy = seg
+    ax = jnp.broadcast_to(X[:, :, None, None], ux.shape)
+    ay = jnp.broadcast_to(Y[:, :, None, None], ux.shape)
+    km, (kfx, kfy), ks = _triangle_moments((ax, ay), (ux, uy), (wx, wy), rho, degree)
+    kv = jnp.stack([km, kfx, kfy, ks], axis=-1).sum(axis=(2, 3))  # (3, size, 4)
+    kv = jnp.where(used[None, :, None], kv, 0.0)
+    owner = triangles[safe].T  # (3, size)
+    return out.at[owner.reshape(-1)].add(kv.reshape(-1, 4))

@@ -171,7 +171,8 @@ def test_chunks_compile_once_and_match_one_call(square_mesh):
     carry = opt.init(square_mesh)
     for stop in (3, 6, 9, 12):  # connectivity changes between chunks; no retrace
         carry = run(opt, carry, jnp.int32(stop))
-    whole = dm.optimize(square_mesh, "odt", max_steps=12)
+    # the raw loop does not renumber the vertices; optimize(reorder=False) neither
+    whole = dm.optimize(square_mesh, "odt", max_steps=12, reorder=False)
     assert np.array_equal(np.asarray(carry["mesh"].triangles), np.asarray(whole.mesh.triangles))
     assert np.allclose(
         np.asarray(carry["mesh"].points), np.asarray(whole.mesh.points), rtol=0, atol=1e-15
