@@ -136,7 +136,8 @@ def _candidates(mesh: Mesh, lift: AbstractConvexFunction, rtol):
 def _flip_pass(
     mesh: Mesh, lift: AbstractConvexFunction, rtol, pass_index, capacity: int, candidates=None
 ):
-    """One pass; `candidates`: `_candidates(mesh, lift, rtol)` if already computed."""
+    """One pass. With `candidates` (`_candidates(mesh, lift, rtol)`, already computed),
+    also returns the candidates of the new mesh, updated locally."""
     tri = mesh.triangles
     nbr = mesh.neighbors
     con = mesh.constrained
@@ -239,7 +240,33 @@ def _flip_pass(
         vertex_segment=mesh.vertex_segment,
         segments=mesh.segments,
     )
-    return new, n_sel
+    if candidates is None:
+        return new, n_sel
+    # The points do not move while flipping, so only edges of the rewritten rows and of
+    # their outer neighbours can change status; every such edge joins two of these
+    # rows, so re-testing the listed rows updates the candidates in O(capacity), not
+    # O(T) (the edge's status lives in its lower-index row, which is listed too).
+    d_rows, c_rows = _candidates_of_rows(new, rows_safe, lift, rtol)
+    dst = jnp.where(keep, rows, T)
+    d = d.at[dst].set(d_rows, mode="drop")
+    cand = cand.reshape(T, 3).at[dst].set(c_rows, mode="drop")
+    return new, n_sel, (nbr, d, cand)
+
+
+def _candidates_of_rows(mesh: Mesh, rows, lift, rtol):
+    """`_candidates` restricted to the triangle rows `rows`: `(d, mask)`, each
+    `(len(rows), 3)`."""
+    tri = mesh.triangles
+    r_tri = tri[rows]
+    r_nbr = mesh.neighbors[rows]
+    total = jnp.sum(tri[jnp.maximum(r_nbr, 0)], axis=-1, dtype=tri.dtype)
+    d = total - r_tri[:, _NEXT] - r_tri[:, _PREV]
+    owner = (r_nbr >= 0) & (rows[:, None] < r_nbr) & ~mesh.constrained[rows]
+    px, py = mesh.points[:, 0], mesh.points[:, 1]
+    a = (px[r_tri], py[r_tri])
+    b = (px[r_tri[:, _NEXT]], py[r_tri[:, _NEXT]])
+    c = (px[r_tri[:, _PREV]], py[r_tri[:, _PREV]])
+    return d, owner & _illegal_xy(a, b, c, (px[d], py[d]), lift, rtol)
 
 
 def count_illegal(mesh: Mesh, lift=None, *, rtol: float = DEFAULT_RTOL) -> Int[Array, ""]:
@@ -341,9 +368,9 @@ def flip_to_delaunay(
 
 @eqx.filter_jit
 def _flip_loop(mesh, lift, rtol, max_passes, capacity):
-    # each pass flips the candidates found after the previous one, so a mesh that is
-    # already Delaunay (most calls inside an optimisation, once it has settled) costs one
-    # candidate test and no pass
+    # one full candidate test, then each pass flips the candidates and re-tests only the
+    # rows it touched; a mesh that is already Delaunay (most calls inside an
+    # optimisation, once it has settled) costs the one test and no pass
     def cond(carry):
         _, cand, passes, _ = carry
         return jnp.any(cand[2]) & (passes < max_passes)
@@ -354,15 +381,15 @@ def _flip_loop(mesh, lift, rtol, max_passes, capacity):
         m, cand, passes, total = carry
         if small < capacity:
             # the usual late pass has a few candidates: a small buffer is much cheaper
-            m, n = jax.lax.cond(
+            m, n, cand = jax.lax.cond(
                 jnp.sum(cand[2], dtype=jnp.int32) <= small,
                 lambda m: _flip_pass(m, lift, rtol, passes, small, cand),
                 lambda m: _flip_pass(m, lift, rtol, passes, capacity, cand),
                 m,
             )
         else:
-            m, n = _flip_pass(m, lift, rtol, passes, capacity, cand)
-        return m, _candidates(m, lift, rtol), passes + 1, total + n
+            m, n, cand = _flip_pass(m, lift, rtol, passes, capacity, cand)
+        return m, cand, passes + 1, total + n
 
     init = (
         mesh,
