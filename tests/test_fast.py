@@ -131,7 +131,13 @@ def test_evaluate_fast_equals_reference(mesh, energy):
 
 
 @pytest.mark.parametrize(
-    "energy,method", [("odt", "odt-fixed-point"), ("cvt", "cvt-lloyd"), ("odt", "lbfgs")]
+    "energy,method",
+    [
+        ("odt", "odt-fixed-point"),
+        # compiles two Lloyd loops (~25 s); the CVT evaluation is compared above in CI
+        pytest.param("cvt", "cvt-lloyd", marks=pytest.mark.slow),
+        ("odt", "lbfgs"),
+    ],
 )
 def test_runs_fast_equal_reference(energy, method):
     start = dm.initial_mesh(dm.unit_square(), 250, kind="random", seed=2)
