@@ -362,8 +362,9 @@ def main():
         text.append("|---|---|---|---|---|---|")
         for t in ttq:
             sec = "not reached" if t["seconds"] is None else f"{t['seconds']:.2f}"
+            its = "not reached" if t["iterations"] is None else t["iterations"]
             text.append(
-                f"| {t['n_points']:,} | {t['energy']} | {t['method']} | {t['iterations']} | "
+                f"| {t['n_points']:,} | {t['energy']} | {t['method']} | {its} | "
                 f"{sec} | {t['converged']} ({t['total_iterations']}) |"
             )
     # N-slope of the per-iteration cost per method (log-log fit over the sizes run)
