@@ -7,11 +7,12 @@ same quantities as the reference functions they stand in for (`odt_energy_closed
 tested against them to 1e-12 (tests/test_fast.py).
 
 Why a separate layout: on XLA's CPU backend, `(T, 3, 2)` arrays combined with
-`jnp.roll` / `jnp.stack` across the corner axis fuse into loops that do not vectorise
-(measured at N = 1e5: 33 ms for the ODT energy, gradient and update written that way,
-9 ms with one `(T,)` array per corner coordinate, benchmarks/README.md). A scatter costs
-about the same for 1, 2 or 4 columns and more for 3 or 5, so the per-vertex sums go out
-in groups of 4.
+`jnp.roll` / `jnp.stack` across the corner axis fuse into loops that do not vectorise:
+a concatenation along the minor axis is evaluated inside the producer loop, one branch
+per element, and shared terms are recomputed per output column. Measured at N = 1e5:
+33 ms for the ODT energy, gradient and update written that way, 7.3 ms with one `(T,)`
+array per corner coordinate and one scatter of per-triangle values (benchmarks/README.md,
+"where the time goes").
 """
 
 from __future__ import annotations

@@ -327,7 +327,7 @@ def fan_moments(
     the sites (the mesh covers $\\Omega$),
     $\\mathbf 1_{V_i \\cap \\Omega} = \\sum_\\tau \\pm \\mathbf 1_{\\text{piece} \\cap \\Omega}$.
     A piece lies in a convex $\\Omega$ unless its circumcenter does not, so only triangles
-    whose circumcenter is outside $\\Omega$ are clipped (Sutherland–Hodgman), at most
+    whose circumcenter is outside $\\Omega$ are clipped (`_clip_segments`), at most
     `capacity` of them, compacted; the rest use the closed form (uniform $\\rho$) or
     quadrature of `degree` on each piece. Everything is differentiable.
 
