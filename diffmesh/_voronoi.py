@@ -25,7 +25,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._fast import compact_indices, corner_xy, scatter_columns
 from ._geometry import circumcenters
-from ._mesh import Mesh
+from ._mesh import _NEXT, _PREV, Mesh
 from ._quadrature import triangle_quadrature
 
 
@@ -257,10 +257,6 @@ def _triangle_moments(a, b, c, rho, degree):
     )
 
 
-_NEXT3 = np.array([1, 2, 0])
-_PREV3 = np.array([2, 0, 1])
-
-
 def _clip_segments(ux, uy, wx, wy, a, b):
     """Clip closed chains of segments `(u -> w)` (one chain per row of the leading axes,
     segments on the last axis) to the half-plane left of the line `a -> b`.
@@ -407,8 +403,8 @@ def _clipped_moments(xs, ys, ccx, ccy, outside, triangles, edges, rho, degree, s
     X = jnp.stack([x[safe] for x in xs])  # (3, size)
     Y = jnp.stack([y[safe] for y in ys])
     cx, cy = jnp.broadcast_to(ccx[safe], X.shape), jnp.broadcast_to(ccy[safe], X.shape)
-    nx, ny = 0.5 * (X + X[_NEXT3]), 0.5 * (Y + Y[_NEXT3])
-    qx, qy = 0.5 * (X + X[_PREV3]), 0.5 * (Y + Y[_PREV3])
+    nx, ny = 0.5 * (X + X[_NEXT]), 0.5 * (Y + Y[_NEXT])
+    qx, qy = 0.5 * (X + X[_PREV]), 0.5 * (Y + Y[_PREV])
     # the 2 pieces of every corner as closed chains of 3 segments, (3, size, 2, 3)
     vx = jnp.stack([jnp.stack([X, nx, cx], -1), jnp.stack([X, cx, qx], -1)], 2)
     vy = jnp.stack([jnp.stack([Y, ny, cy], -1), jnp.stack([Y, cy, qy], -1)], 2)
