@@ -64,7 +64,7 @@ def one(method, n, repeats):
             energy = dm.ODTEnergy()
         elif method == "odt-quadrature":
             rho = dm.GaussianBumps([[0.3, 0.6]], [0.2], [4.0])
-            energy = dm.ODTEnergy(u=dm.ExpSquaredNorm(1.0), rho=rho, degree=4)
+            energy = dm.ODTEnergy(u=dm.ExpSquaredNorm(1.0), rho=rho, quad_degree=4)
         elif method == "cvt-fan":
             energy = dm.CVTEnergy(domain=dm.unit_square())
         else:  # cvt-clipped: the cell-polygon reference algorithm

@@ -390,7 +390,7 @@ def main():
 def write_readme_section(tag, text, meta):
     """Replace the lines between `<!-- {tag}:begin -->` and `<!-- {tag}:end -->` in
     benchmarks/README.md with the new tables (written atomically)."""
-    from diffmesh._run import write_text_atomic
+    from diffmesh.io import write_text_atomic
 
     path = os.path.join(os.path.dirname(__file__), "README.md")
     with open(path) as fh:

@@ -3,6 +3,9 @@
 Importing diffmesh turns on 64-bit floats in JAX (set ``jax.config.update(
 "jax_enable_x64", False)`` afterwards to work in float32; every function follows the dtype
 of the mesh points).
+
+This namespace lists what a user calls. Kernels, reference oracles and the loop's pieces
+are in `diffmesh.internal` (no stability promise).
 """
 
 import jax as _jax
@@ -10,12 +13,12 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
-from . import io as io
+from . import internal as internal, io as io
 from ._boundary import (
     constrain_displacement as constrain_displacement,
     project_points as project_points,
 )
-from ._delaunay import delaunay as delaunay, lower_hull_triangles as lower_hull_triangles
+from ._delaunay import delaunay as delaunay
 from ._density import (
     AbstractDensity as AbstractDensity,
     DensityFunction as DensityFunction,
@@ -24,7 +27,6 @@ from ._density import (
     TanhFront as TanhFront,
     Uniform as Uniform,
     as_density as as_density,
-    check_density as check_density,
 )
 from ._domain import (
     Polygon as Polygon,
@@ -38,26 +40,14 @@ from ._energy._base import (
     AbstractEnergy as AbstractEnergy,
     CVTEnergy as CVTEnergy,
     ODTEnergy as ODTEnergy,
-)
-from ._energy._cvt import cvt_gradient as cvt_gradient
-from ._energy._odt import (
+    cvt_energy as cvt_energy,
     odt_energy as odt_energy,
-    odt_energy_closed_form as odt_energy_closed_form,
-    odt_energy_quadrature as odt_energy_quadrature,
-    odt_energy_simplices as odt_energy_simplices,
-    odt_gradient as odt_gradient,
-    odt_update as odt_update,
 )
-from ._fast import (
-    loop_metrics as loop_metrics,
-    odt_closed_form_fused as odt_closed_form_fused,
-)
+from ._energy._odt import odt_energy_simplices as odt_energy_simplices, odt_update as odt_update
 from ._flip import (
-    DEFAULT_RTOL as DEFAULT_RTOL,
     count_illegal as count_illegal,
     flip_pass as flip_pass,
     flip_to_delaunay as flip_to_delaunay,
-    flip_to_delaunay_reference as flip_to_delaunay_reference,
     is_illegal as is_illegal,
 )
 from ._functions import (
@@ -74,7 +64,7 @@ from ._geometry import (
     signed_areas as signed_areas,
 )
 from ._hull import convex_hull as convex_hull
-from ._implicit import jaxopt_minimize as jaxopt_minimize, optimized_points as optimized_points
+from ._implicit import optimized_points as optimized_points
 from ._initial import boundary_points as boundary_points, initial_mesh as initial_mesh
 from ._mesh import (
     Mesh as Mesh,
@@ -100,25 +90,55 @@ from ._metrics import (
     triangle_areas as triangle_areas,
     weighted_edge_sum as weighted_edge_sum,
 )
+from ._options import SolverOptions as SolverOptions
+from ._plot import plot_mesh as plot_mesh, save_figure as save_figure
 from ._quadrature import integrate as integrate, triangle_quadrature as triangle_quadrature
 from ._shard import device_mesh as device_mesh, shard_mesh as shard_mesh
+from ._solution import HISTORY_KEYS as HISTORY_KEYS, Result as Result, Solution as Solution
 from ._solve import (
+    METHODS as METHODS,
     Optimizer as Optimizer,
-    Result as Result,
-    Solution as Solution,
+    default_method as default_method,
     make_optimizer as make_optimizer,
     optimize as optimize,
 )
-from ._voronoi import (
-    VoronoiCells as VoronoiCells,
-    cell_moments as cell_moments,
-    default_clip_capacity as default_clip_capacity,
-    fan_moments as fan_moments,
-    halfplanes as halfplanes,
-    vertex_rings as vertex_rings,
-    voronoi_cells as voronoi_cells,
-)
+from ._voronoi import VoronoiCells as VoronoiCells, voronoi_cells as voronoi_cells
 from .io import read_mesh as read_mesh, write_mesh as write_mesh
 
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
+
+# Names that moved to `diffmesh.internal` in 0.2.0; `dm.<name>` keeps working, with a
+# DeprecationWarning, until the next release.
+_MOVED = (
+    "DEFAULT_RTOL",
+    "cell_moments",
+    "check_density",
+    "cvt_gradient",
+    "default_clip_capacity",
+    "fan_moments",
+    "flip_to_delaunay_reference",
+    "halfplanes",
+    "jaxopt_minimize",
+    "loop_metrics",
+    "lower_hull_triangles",
+    "odt_closed_form_fused",
+    "odt_energy_closed_form",
+    "odt_energy_quadrature",
+    "odt_gradient",
+    "vertex_rings",
+)
+
+
+def __getattr__(name):
+    if name in _MOVED:
+        import warnings
+
+        warnings.warn(
+            f"`diffmesh.{name}` moved to `diffmesh.internal.{name}`; the old name goes in "
+            "the next release.",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return getattr(internal, name)
+    raise AttributeError(f"module 'diffmesh' has no attribute {name!r}")

@@ -107,7 +107,8 @@ def _slug(overrides) -> str:
 
 
 def _sweep(path, overrides, quiet) -> int:
-    from ._run import METRIC_KEYS, default_output_dir, write_text_atomic
+    from ._run import METRIC_KEYS, default_output_dir
+    from .io import write_text_atomic
 
     combos = expand_sweep(overrides)
     extra = ["output.quiet=true"] if quiet else []
@@ -153,9 +154,12 @@ def cmd_config(args) -> int:
 
 
 def cmd_figures(args) -> int:
-    try:
-        import paper_figures
-    except ImportError:
+    # the figures are the application layer above the library: reached as a program,
+    # never imported, so that diffmesh does not depend on them
+    import importlib.util
+    import subprocess
+
+    if importlib.util.find_spec("paper_figures") is None:
         print(
             "`paper_figures` is not importable: install diffmesh from its repository "
             "(pip install -e .) to regenerate the figures.",
@@ -163,7 +167,7 @@ def cmd_figures(args) -> int:
         )
         return 1
     argv = (["--smoke"] if args.smoke else []) + (["--force"] if args.force else [])
-    return paper_figures.main(argv)
+    return subprocess.call([sys.executable, "-m", "paper_figures", *argv])
 
 
 def build_parser() -> argparse.ArgumentParser:

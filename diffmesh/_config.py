@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import inspect
 import itertools
 import os
+import typing
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -20,7 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from ._domain import Polygon, disk, l_shape, rectangle, square_with_hole, unit_square
-from ._solve import FLIP_SCHEDULES, METHODS, make_optimizer
+from ._options import METHODS, OptionError, SolverOptions
 
 
 class ConfigError(ValueError):
@@ -32,7 +32,6 @@ MESH_KINDS = ("random", "jittered", "triangle")
 DENSITIES = ("uniform", "gaussian_bumps", "tanh_front")
 CONVEX = ("squared_norm", "quadratic_form", "exp_squared_norm")
 ENERGIES = ("odt", "cvt")
-MEMORY = ("reset", "keep")
 
 
 @dataclass
@@ -83,29 +82,37 @@ class ConvexConfig:
     scale: float = 10.0
 
 
-# the library's own defaults, so that a config and a direct `optimize` call agree
-_OPT = {k: p.default for k, p in inspect.signature(make_optimizer).parameters.items()}
+def _solver_config():
+    """`SolverConfig`: `energy`, `method`, `chunk`, then every field of `SolverOptions`
+    with its default and type, so a config and a direct `optimize` call agree and the
+    checks live in `SolverOptions` alone."""
+    own = [
+        ("energy", str, field(default="odt")),
+        ("method", str | None, field(default=None)),
+        ("chunk", int, field(default=25)),
+    ]
+    hints = typing.get_type_hints(SolverOptions)
+    opts = [
+        (f.name, hints[f.name], field(default=f.default)) for f in dataclasses.fields(SolverOptions)
+    ]
+    cls = dataclasses.make_dataclass("SolverConfig", own + opts)
+    cls.__doc__ = (
+        "Energy, method, iterations per compiled `chunk`, and the fields of "
+        "`diffmesh.SolverOptions` (same names, defaults and checks)."
+    )
+    return cls
 
 
-@dataclass
-class SolverConfig:
-    """Energy, method and the options of `diffmesh.optimize`; unset options take the
-    library's defaults (`fix_boundary: null` is True for ODT, False for CVT)."""
+SolverConfig = _solver_config()
+SOLVER_OPTION_KEYS = tuple(f.name for f in dataclasses.fields(SolverOptions))
 
-    energy: str = "odt"
-    method: str | None = None
-    max_steps: int = 300
-    rtol: float = 1e-8
-    gtol: float = _OPT["gtol"]
-    xtol: float = _OPT["xtol"]
-    flip: str = _OPT["flip"]
-    flip_every: int = _OPT["flip_every"]
-    memory: str = _OPT["memory"]
-    fix_boundary: bool | None = _OPT["fix_boundary"]
-    safety: float = _OPT["safety"]
-    fast: bool = _OPT["fast"]
-    degree: int = 6
-    chunk: int = 25
+
+def solver_options(cfg: DictConfig) -> SolverOptions:
+    """The `SolverOptions` of a config (`ConfigError` naming the key when one is bad)."""
+    try:
+        return SolverOptions(**{k: cfg.solver[k] for k in SOLVER_OPTION_KEYS})
+    except OptionError as e:
+        raise ConfigError(f"config key 'solver.{e.name}': {e}") from None
 
 
 @dataclass
@@ -139,8 +146,6 @@ _CHOICES = {
     "u.kind": CONVEX,
     "solver.energy": ENERGIES,
     "solver.method": (None,) + METHODS,
-    "solver.flip": FLIP_SCHEDULES,
-    "solver.memory": MEMORY,
 }
 
 
@@ -233,22 +238,10 @@ def validate_config(cfg: DictConfig) -> None:
 
     positive("mesh.n", 4)
     positive("mesh.seed", 0)
-    positive("solver.max_steps")
-    positive("solver.flip_every")
     positive("solver.chunk")
-    positive("solver.degree")
     positive("domain.n_sides", 3)
-    for key in ("solver.rtol", "solver.gtol", "solver.xtol"):
-        value = OmegaConf.select(cfg, key)
-        if not np.isfinite(value) or value < 0:
-            raise ConfigError(f"config key {key!r} must be a finite number >= 0, got {value!r}.")
     s = cfg.solver
-    if s.rtol <= 0 and s.gtol <= 0 and s.xtol <= 0:
-        raise ConfigError(
-            "config keys 'solver.rtol', 'solver.gtol', 'solver.xtol': one must be > 0."
-        )
-    if not 0 < s.safety < 1:
-        raise ConfigError(f"config key 'solver.safety' must be in (0, 1), got {s.safety!r}.")
+    solver_options(cfg)
     if s.method == "odt-fixed-point" and s.energy != "odt":
         raise ConfigError("config key 'solver.method': 'odt-fixed-point' needs solver.energy=odt.")
     if s.method == "cvt-lloyd" and s.energy != "cvt":

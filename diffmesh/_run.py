@@ -12,11 +12,12 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from ._config import build_convex, build_density, build_domain
+from ._config import build_convex, build_density, build_domain, solver_options
 from ._initial import initial_mesh
 from ._metrics import mesh_quality
-from ._solve import HISTORY_KEYS, Result, default_method, optimize
-from .io import atomic_path, write_mesh
+from ._solution import HISTORY_KEYS, Result
+from ._solve import default_method, optimize
+from .io import write_mesh, write_text_atomic
 
 
 METRIC_KEYS = (
@@ -39,15 +40,6 @@ METRIC_KEYS = (
     "wall_time_s",
     "compile_time_s",
 )
-
-
-def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
-    """Write `text` to a temporary file beside `path`, then rename it into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8", newline="") as f:
-        f.write(text)
-    return path
 
 
 def default_output_dir(name: str, root: str | os.PathLike = "outputs") -> Path:
@@ -95,22 +87,12 @@ def run_experiment(cfg: DictConfig, output_dir: str | os.PathLike | None = None,
         mesh,
         s.energy,
         s.method,
-        max_steps=int(s.max_steps),
         rho=build_density(cfg),
         u=build_convex(cfg) if s.energy == "odt" else None,
         domain=domain,
         chunk=int(s.chunk),
         progress=progress,
-        flip=s.flip,
-        flip_every=int(s.flip_every),
-        fix_boundary=s.fix_boundary,
-        memory=s.memory,
-        safety=float(s.safety),
-        rtol=float(s.rtol),
-        gtol=float(s.gtol),
-        xtol=float(s.xtol),
-        fast=bool(s.fast),
-        degree=int(s.degree),
+        options=solver_options(cfg),
     )
     h = sol.history
     quality = mesh_quality(sol.mesh)

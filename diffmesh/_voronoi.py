@@ -36,13 +36,13 @@ class VoronoiCells(eqx.Module):
 
     - `polygons`: `(n_points, n_slots, 2)` counter-clockwise vertices, padded by repeating
       the last one.
-    - `degree`: `(n_points,)` number of incident triangles of each site.
+    - `vertex_degree`: `(n_points,)` number of incident triangles of each site.
     - `overflow`: `(n_points,)` sites whose degree exceeded `max_degree` (their polygon is
       truncated and must not be used).
     """
 
     polygons: Float[Array, "n_points n_slots 2"]
-    degree: Int[Array, " n_points"]
+    vertex_degree: Int[Array, " n_points"]
     overflow: Bool[Array, " n_points"]
 
 
@@ -146,7 +146,7 @@ def voronoi_cells(
     if edges is None:
         # Interior cells only; hull sites collapse to their own position (zero area).
         polys = jnp.where(is_open[:, None, None], pts[:, None, :], chain)
-        return VoronoiCells(polygons=polys, degree=degree, overflow=overflow)
+        return VoronoiCells(polygons=polys, vertex_degree=degree, overflow=overflow)
     # Hull sites: close the chain with points far out along the two bisector rays.
     tri = mesh.triangles
     t_first = ring[:, 0]
@@ -179,17 +179,17 @@ def voronoi_cells(
     polys = jnp.where(is_open[:, None, None], open_poly, closed_poly)
     for e in range(edges.shape[0]):  # the domain's few edges; every cell at once
         polys = jax.vmap(_clip, in_axes=(0, None, None))(polys, edges[e, 0], edges[e, 1])
-    return VoronoiCells(polygons=polys, degree=degree, overflow=overflow)
+    return VoronoiCells(polygons=polys, vertex_degree=degree, overflow=overflow)
 
 
-def cell_moments(cells: VoronoiCells, sites: Float[Array, "n_points 2"], rho, degree: int = 4):
+def cell_moments(cells: VoronoiCells, sites: Float[Array, "n_points 2"], rho, quad_degree: int = 4):
     """Mass $m_i = \\int_{V_i} \\rho$, first moment $\\int_{V_i} x\\rho$ and the CVT term
     $\\int_{V_i} \\rho\\|x - p_i\\|^2$ of every cell, by quadrature on the fan of triangles
     $(p_i, v_k, v_{k+1})$ (signed areas, so the fan is exact for any simple polygon).
 
     **Returns:** `(mass (N,), first_moment (N, 2), energy (N,))`.
     """
-    bary, w = triangle_quadrature(degree)
+    bary, w = triangle_quadrature(quad_degree)
     poly = cells.polygons
     nxt = jnp.roll(poly, -1, axis=1)
     p0 = sites[:, None, :]
@@ -223,7 +223,7 @@ def default_clip_capacity(n_triangles: int) -> int:
     return int(min(n_triangles, max(256, 12 * int(np.ceil(np.sqrt(n_triangles))))))
 
 
-def _triangle_moments(a, b, c, rho, degree):
+def _triangle_moments(a, b, c, rho, quad_degree):
     """Signed $\\int \\rho$, $\\int \\rho (x - a)$, $\\int \\rho \\|x - a\\|^2$ over triangles
     `(a, b, c)`, each given as an `(x, y)` pair of same-shape arrays (separate
     coordinates keep XLA's CPU loops vectorised). Closed form for `rho=None` (uniform 1).
@@ -239,7 +239,7 @@ def _triangle_moments(a, b, c, rho, degree):
             e1x * e1x + e1y * e1y + e2x * e2x + e2y * e2y + e1x * e2x + e1y * e2y
         )
         return area, (third * (e1x + e2x), third * (e1y + e2y)), second
-    bary, w = triangle_quadrature(degree)
+    bary, w = triangle_quadrature(quad_degree)
     lead = (1,) * e1x.ndim
     l1, l2, w = (
         bary[:, 1].reshape(lead + (-1,)),
@@ -307,7 +307,7 @@ def fan_moments(
     triangles: Int[Array, "n_triangles 3"],
     rho,
     edges: Float[Array, "n_edges 2 2"] | None,
-    degree: int = 4,
+    quad_degree: int = 4,
     capacity: int | None = None,
 ):
     """Moments of every Voronoi cell (clipped to $\\Omega$) as sums over triangles, with no
@@ -325,7 +325,7 @@ def fan_moments(
     A piece lies in a convex $\\Omega$ unless its circumcenter does not, so only triangles
     whose circumcenter is outside $\\Omega$ are clipped (`_clip_segments`), at most
     `capacity` of them, compacted; the rest use the closed form (uniform $\\rho$) or
-    quadrature of `degree` on each piece. Everything is differentiable.
+    quadrature of `quad_degree` on each piece. Everything is differentiable.
 
     **Arguments:**
 
@@ -365,8 +365,8 @@ def fan_moments(
         nxt = (0.5 * (xs[k] + xs[(k + 1) % 3]), 0.5 * (ys[k] + ys[(k + 1) % 3]))
         prv = (0.5 * (xs[k] + xs[(k + 2) % 3]), 0.5 * (ys[k] + ys[(k + 2) % 3]))
         # two pieces per corner: (p, m_next, c) and (p, c, m_prev)
-        m1, (f1x, f1y), s1 = _triangle_moments(p, nxt, (ccx, ccy), rho, degree)
-        m2, (f2x, f2y), s2 = _triangle_moments(p, (ccx, ccy), prv, rho, degree)
+        m1, (f1x, f1y), s1 = _triangle_moments(p, nxt, (ccx, ccy), rho, quad_degree)
+        m2, (f2x, f2y), s2 = _triangle_moments(p, (ccx, ccy), prv, rho, quad_degree)
         for col, v in zip(cols, (m1 + m2, f1x + f2x, f1y + f2y, s1 + s2), strict=True):
             # clipped triangles contribute through the compacted pass below instead
             col.append(v if outside is None else jnp.where(outside, 0.0, v))
@@ -379,7 +379,7 @@ def fan_moments(
         def clipped(size):
             def f(out):
                 return _clipped_moments(
-                    xs, ys, ccx, ccy, outside, triangles, edges, rho, degree, size, out
+                    xs, ys, ccx, ccy, outside, triangles, edges, rho, quad_degree, size, out
                 )
 
             return f
@@ -394,7 +394,7 @@ def fan_moments(
     return out[:, 0], out[:, 1:3], out[:, 3], n_clipped
 
 
-def _clipped_moments(xs, ys, ccx, ccy, outside, triangles, edges, rho, degree, size, out):
+def _clipped_moments(xs, ys, ccx, ccy, outside, triangles, edges, rho, quad_degree, size, out):
     """`out` plus the fan moments of the (at most `size`) triangles whose circumcenter
     is outside $\\Omega$, their pieces clipped to $\\Omega$, summed to the vertices."""
     T = triangles.shape[0]
@@ -414,7 +414,7 @@ def _clipped_moments(xs, ys, ccx, ccy, outside, triangles, edges, rho, degree, s
     ux, uy, wx, wy = seg
     ax = jnp.broadcast_to(X[:, :, None, None], ux.shape)
     ay = jnp.broadcast_to(Y[:, :, None, None], ux.shape)
-    km, (kfx, kfy), ks = _triangle_moments((ax, ay), (ux, uy), (wx, wy), rho, degree)
+    km, (kfx, kfy), ks = _triangle_moments((ax, ay), (ux, uy), (wx, wy), rho, quad_degree)
     kv = jnp.stack([km, kfx, kfy, ks], axis=-1).sum(axis=(2, 3))  # (3, size, 4)
     kv = jnp.where(used[None, :, None], kv, 0.0)
     owner = triangles[safe].T  # (3, size)

@@ -10,7 +10,7 @@ import numpy as np
 from omegaconf import OmegaConf
 
 import diffmesh as dm
-from diffmesh._run import write_text_atomic
+from diffmesh.io import write_text_atomic
 
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -31,7 +31,7 @@ def run(p: dict) -> dict:
         domain=domain,
         rho=rho,
         rtol=float(p["rtol"]),
-        degree=6,
+        quad_degree=6,
     )
     x = np.asarray(sol.mesh.points)[:, 0]
     inner = np.asarray(sol.mesh.vertex_kind) == dm.VertexKind.INTERIOR

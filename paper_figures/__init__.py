@@ -13,11 +13,21 @@ from pathlib import Path
 import numpy as np
 
 import diffmesh as dm
-from diffmesh._plot import _pyplot, plot_mesh, save_figure
+from diffmesh import plot_mesh, save_figure
 from experiments import enable_compilation_cache, get
 
 
 OUT = Path(__file__).resolve().parent / "output"
+
+
+def _pyplot():
+    """matplotlib's pyplot on the headless Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def _mesh(d):

@@ -66,8 +66,8 @@ BUMP = dm.GaussianBumps([[0.3, 0.6], [0.8, 0.2]], [0.15, 0.1], [4.0, 2.0], base=
 @pytest.mark.parametrize("seed", [0, 1])
 def test_odt_autodiff_equals_seed_gradient(n, seed):
     mesh = square_mesh(n, seed)
-    g_ad = jax.grad(dm.odt_energy)(mesh.points, mesh.triangles)
-    g_an = dm.odt_gradient(mesh.points, mesh.triangles)
+    g_ad = jax.grad(dm.odt_energy)(mesh.points, mesh)
+    g_an = dm.internal.odt_gradient(mesh.points, mesh.triangles)
     assert rel_err(g_ad, g_an, interior(mesh)) <= 1e-10
 
 
@@ -77,28 +77,30 @@ def test_odt_autodiff_equals_seed_gradient(n, seed):
 )
 def test_odt_general_u_autodiff_equals_seed_gradient(n, u):
     mesh = big_square_mesh(n, 0)
-    g_ad = jax.grad(dm.odt_energy)(mesh.points, mesh.triangles, u, None, 14)
-    g_an = dm.odt_gradient(mesh.points, mesh.triangles, u)
+    g_ad = jax.grad(dm.odt_energy)(mesh.points, mesh, u, None, 14)
+    g_an = dm.internal.odt_gradient(mesh.points, mesh.triangles, u)
     assert rel_err(g_ad, g_an, interior(mesh)) <= 1e-10
 
 
 def test_closed_form_equals_quadrature_and_quadrature_converges():
     mesh = square_mesh(200, 3)
-    closed = float(dm.odt_energy_closed_form(mesh.points, mesh.triangles))
+    closed = float(dm.internal.odt_energy_closed_form(mesh.points, mesh.triangles))
     quad = float(
-        dm.odt_energy_quadrature(mesh.points, mesh.triangles, dm.SquaredNorm(), dm.Uniform(), 2)
+        dm.internal.odt_energy_quadrature(
+            mesh.points, mesh.triangles, dm.SquaredNorm(), dm.Uniform(), 2
+        )
     )
     assert quad == pytest.approx(closed, rel=1e-13)
-    assert float(
-        dm.odt_energy(mesh.points, mesh.triangles, None, dm.Uniform(2.5))
-    ) == pytest.approx(2.5 * closed, rel=1e-13)
+    assert float(dm.odt_energy(mesh.points, mesh, None, dm.Uniform(2.5))) == pytest.approx(
+        2.5 * closed, rel=1e-13
+    )
     # a non-polynomial u: the error falls as the degree rises
     big = big_square_mesh(300, 0)
     u = dm.ExpSquaredNorm(10.0)
     wide = dm.GaussianBumps([[1.0, -2.0]], [2.0], [3.0])  # resolved by the mesh
-    ref = float(dm.odt_energy_quadrature(big.points, big.triangles, u, wide, 30))
+    ref = float(dm.internal.odt_energy_quadrature(big.points, big.triangles, u, wide, 30))
     errs = [
-        abs(float(dm.odt_energy_quadrature(big.points, big.triangles, u, wide, d)) - ref)
+        abs(float(dm.internal.odt_energy_quadrature(big.points, big.triangles, u, wide, d)) - ref)
         for d in (1, 3, 6, 10)
     ]
     assert errs[0] > errs[1] > errs[2] > errs[3] and errs[3] < 1e-8 * abs(ref)
@@ -111,18 +113,16 @@ def test_closed_form_equals_quadrature_and_quadrature_converges():
 )
 def test_odt_check_grads_orders_1_and_2(u, rho):
     mesh = square_mesh(25, 0)
-    tri = mesh.triangles
 
     def f(p):
-        return dm.odt_energy(p, tri, u, rho, 8)
+        return dm.odt_energy(p, mesh, u, rho, 8)
 
     check_grads(f, (mesh.points,), order=2, modes=("fwd", "rev"), eps=1e-5, rtol=1e-5)
 
 
 def test_odt_hessian_vector_product_matches_finite_differences():
     mesh = square_mesh(60, 2)
-    tri = mesh.triangles
-    f = lambda p: dm.odt_energy(p, tri, dm.ExpSquaredNorm(3.0), BUMP, 8)
+    f = lambda p: dm.odt_energy(p, mesh, dm.ExpSquaredNorm(3.0), BUMP, 8)
     g = jax.grad(f)
     v = jax.random.normal(jax.random.PRNGKey(0), mesh.points.shape)
     hvp = jax.jvp(g, (mesh.points,), (v,))[1]
@@ -152,8 +152,8 @@ def test_odt_update_zeroes_the_vertex_gradient_and_equals_barycentric_form():
     grad = jax.grad(dm.odt_energy)
     for i in np.flatnonzero(free)[:12]:
         moved = pts.at[i].set(new[i])
-        gi = np.asarray(grad(moved, tri)[i])
-        g0 = np.asarray(grad(pts, tri)[i])
+        gi = np.asarray(grad(moved, mesh)[i])
+        g0 = np.asarray(grad(pts, mesh)[i])
         assert np.linalg.norm(gi) <= 1e-10 * max(np.linalg.norm(g0), 1e-12) + 1e-15
 
 
@@ -172,15 +172,15 @@ def test_general_u_update_zeroes_the_vertex_gradient(u):
     new = dm.odt_update(pts, tri, u)
     for i in np.flatnonzero(interior(mesh))[:8]:
         moved = pts.at[i].set(new[i])
-        gi = np.asarray(dm.odt_gradient(moved, tri, u)[i])
-        g0 = np.asarray(dm.odt_gradient(pts, tri, u)[i])
+        gi = np.asarray(dm.internal.odt_gradient(moved, tri, u)[i])
+        g0 = np.asarray(dm.internal.odt_gradient(pts, tri, u)[i])
         assert np.linalg.norm(gi) <= 1e-9 * np.linalg.norm(g0)
 
 
 def test_odt_decreases_along_negative_gradient_and_invariances():
     mesh = square_mesh(200, 5)
-    pts, tri = mesh.points, mesh.triangles
-    e = lambda p: dm.odt_energy(p, tri)
+    pts, _tri = mesh.points, mesh.triangles
+    e = lambda p: dm.odt_energy(p, mesh)
     g = jax.grad(e)(pts)
     g = jnp.where(jnp.asarray(interior(mesh))[:, None], g, 0.0)
     assert float(e(pts - 1e-3 * g / jnp.abs(g).max() * 1e-2)) < float(e(pts))
@@ -194,11 +194,11 @@ def test_odt_decreases_along_negative_gradient_and_invariances():
 
 def test_odt_gradients_in_density_and_u_parameters():
     mesh = big_square_mesh(150, 2)
-    pts, tri = mesh.points, mesh.triangles
+    pts, _tri = mesh.points, mesh.triangles
     rho = dm.GaussianBumps([[1.0, -2.0]], [1.5], [3.0])
 
     def energy(rho, u):
-        return dm.odt_energy(pts, tri, u, rho, 10)
+        return dm.odt_energy(pts, mesh, u, rho, 10)
 
     u = dm.ExpSquaredNorm(10.0)
     g_rho, g_u = jax.grad(energy, argnums=(0, 1))(rho, u)
@@ -274,7 +274,7 @@ def test_cvt_with_density_gradient(mode):
     energy = dm.CVTEnergy(
         rho=BUMP,
         domain=dm.unit_square() if mode == "clipped" else None,
-        degree=12,
+        quad_degree=12,
         algorithm="polygon" if mode == "clipped" else "fan",
     )
     g_ad = jax.grad(energy)(mesh.points, mesh)
@@ -293,15 +293,20 @@ def test_cvt_with_interior_sites_only_in_convex_domain():
     assert float(jnp.sum(mass)) == pytest.approx(1.0, rel=1e-12)
     assert rel_err(jax.grad(energy)(mesh.points, mesh), energy.gradient(mesh)) <= 1e-10
     # the fan algorithm needs the mesh to cover the domain: NaN under jit, an error first
-    fan = dm.CVTEnergy(domain=dm.unit_square())
+    fan = dm.CVTEnergy(domain=dm.unit_square(), algorithm="fan")
     assert np.isnan(float(eqx.filter_jit(fan.value)(mesh)))
     with pytest.raises(ValueError, match="does not cover|covers an area"):
         fan.validate(mesh)
+    # the default picks the polygons under jit too, gradient included
+    auto = dm.CVTEnergy(domain=dm.unit_square())
+    e_auto, g_auto = eqx.filter_jit(lambda p, m: jax.value_and_grad(auto)(p, m))(mesh.points, mesh)
+    assert float(e_auto) == pytest.approx(float(energy.value(mesh)), rel=1e-12)
+    assert rel_err(g_auto, energy.gradient(mesh)) <= 1e-10
 
 
 def test_cvt_check_grads():
     mesh = square_mesh(40, 3, kind="jittered")
-    energy = dm.CVTEnergy(rho=BUMP, domain=dm.unit_square(), degree=6, algorithm="polygon")
+    energy = dm.CVTEnergy(rho=BUMP, domain=dm.unit_square(), quad_degree=6, algorithm="polygon")
     check_grads(
         lambda p: energy(p, mesh),
         (mesh.points,),
@@ -347,15 +352,21 @@ def test_cvt_fan_derivatives_against_finite_differences():
     """Value, gradient and Hessian-vector product of the fan energy along motions that
     keep boundary vertices on the boundary (corners fixed), by central differences."""
     mesh = square_mesh(200, 5, kind="jittered")
-    energy = dm.CVTEnergy(rho=BUMP, domain=dm.unit_square(), degree=8)
+    energy = dm.CVTEnergy(rho=BUMP, domain=dm.unit_square(), quad_degree=8)
     d = _tangent_direction(mesh, 0)
     h = 1e-6
     f = lambda s: float(energy(mesh.points + s * d, mesh))  # noqa: E731
     fd = (f(h) - f(-h)) / (2 * h)
     g = jax.grad(energy)(mesh.points, mesh)
     assert float(jnp.vdot(g, d)) == pytest.approx(fd, rel=1e-6)
-    # the gradient in every direction, boundary-normal included, is 2 m (p - c)
-    assert rel_err(g, energy.gradient(mesh)) <= 1e-12
+    # the gradient in every direction, boundary-normal included, is the true gradient of
+    # the clipped Voronoi energy: autodiff through the polygon algorithm, which clips
+    # V_i to Omega for any site positions (independent code: no fan, no custom JVP)
+    poly = dm.CVTEnergy(rho=BUMP, domain=dm.unit_square(), quad_degree=8, algorithm="polygon")
+    g_poly = jax.grad(poly)(mesh.points, mesh)
+    assert rel_err(g, g_poly) <= 1e-9
+    boundary = ~interior(mesh)
+    assert np.abs(np.asarray(g)[boundary]).max() > 1e-3  # rows that test the claim
     grad = jax.grad(energy)
     hvp = jax.jvp(lambda p: grad(p, mesh), (mesh.points,), (d,))[1]
     fd_g = (grad(mesh.points + h * d, mesh) - grad(mesh.points - h * d, mesh)) / (2 * h)
@@ -367,13 +378,43 @@ def test_cvt_fan_clip_capacity():
     mesh = square_mesh(300, 2)
     n_clipped = int(dm.CVTEnergy(domain=dm.unit_square()).clipped_count(mesh))
     assert n_clipped >= 2
-    small = dm.CVTEnergy(domain=dm.unit_square(), clip_capacity=n_clipped - 1)
+    small = dm.CVTEnergy(domain=dm.unit_square(), clip_capacity=n_clipped - 1, algorithm="fan")
     assert np.isnan(float(small.value(mesh)))
     with pytest.raises(ValueError, match="clip_capacity"):
         small.validate(mesh)
-    exact = dm.CVTEnergy(domain=dm.unit_square(), clip_capacity=n_clipped)
+    exact = dm.CVTEnergy(domain=dm.unit_square(), clip_capacity=n_clipped, algorithm="fan")
     ref = dm.CVTEnergy(domain=dm.unit_square(), algorithm="polygon")
     assert float(exact.value(mesh)) == pytest.approx(float(ref.value(mesh)), rel=1e-12)
+    # the default ("auto") falls back to the polygons where the fan would not be exact
+    auto = dm.CVTEnergy(domain=dm.unit_square(), clip_capacity=n_clipped - 1)
+    auto.validate(mesh)
+    assert float(auto.value(mesh)) == pytest.approx(float(ref.value(mesh)), rel=1e-12)
+    assert auto.for_mesh(mesh).algorithm == "polygon"
+    assert exact.for_mesh(mesh).algorithm == "fan"
+    assert dm.CVTEnergy(domain=dm.unit_square()).for_mesh(mesh).algorithm == "fan"
+
+
+def test_cvt_default_just_works_for_free_sites_inside_the_domain():
+    """Sites that do not reach the boundary (the classic CVT input): the default energy
+    is finite and equals the polygon algorithm, where the fan alone gives NaN."""
+    rng = np.random.default_rng(0)
+    mesh = dm.delaunay(0.05 + 0.9 * rng.random((120, 2)))
+    sq = dm.unit_square()
+    auto, fan = dm.CVTEnergy(domain=sq), dm.CVTEnergy(domain=sq, algorithm="fan")
+    poly = dm.CVTEnergy(domain=sq, algorithm="polygon")
+    assert np.isnan(float(fan.value(mesh)))
+    with pytest.raises(ValueError, match="covers an area"):
+        fan.validate(mesh)
+    auto.validate(mesh)
+    assert float(auto.value(mesh)) == pytest.approx(float(poly.value(mesh)), rel=1e-12)
+    assert float(dm.cvt_energy(mesh.points, mesh, domain=sq)) == pytest.approx(
+        float(poly.value(mesh)), rel=1e-12
+    )
+    # Monte Carlo: the clipped cells tile the whole square
+    x = rng.random((200_000, 2))
+    dist, _ = scipy.spatial.cKDTree(np.asarray(mesh.points)).query(x)
+    samples = dist**2
+    assert abs(float(auto.value(mesh)) - samples.mean()) < 4 * samples.std() / np.sqrt(len(x))
 
 
 def test_cvt_masses_and_monte_carlo():
@@ -383,7 +424,7 @@ def test_cvt_masses_and_monte_carlo():
     _, mass, _, e_terms = uni.terms(mesh.points, mesh)
     assert float(jnp.sum(mass)) == pytest.approx(1.0, rel=1e-12)
     assert bool(jnp.all(mass > 0))
-    dens = dm.CVTEnergy(rho=BUMP, domain=domain, degree=12)
+    dens = dm.CVTEnergy(rho=BUMP, domain=domain, quad_degree=12)
     _, mass_r, _, e_r = dens.terms(mesh.points, mesh)
     fine = dm.initial_mesh(domain, 3000, kind="jittered", seed=0)
     total = float(dm.integrate(fine, BUMP, degree=14))
@@ -406,8 +447,18 @@ def test_lloyd_map_is_the_centroid_and_decreases_energy():
     e0 = float(energy.value(mesh))
     mesh2, _ = dm.flip_to_delaunay(mesh.with_points(new))
     assert float(energy.value(mesh2)) < e0
-    _, mass, cen, _ = energy.terms(mesh.points, mesh)
-    assert np.allclose(np.asarray(new), np.asarray(cen))
+    # Lloyd's map is the cell centroid: against Monte Carlo centroids of the
+    # nearest-site regions (independent of the cell code), within 5 standard errors
+    rng = np.random.default_rng(3)
+    x = rng.random((400_000, 2))
+    _, owner = scipy.spatial.cKDTree(np.asarray(mesh.points)).query(x)
+    count = np.bincount(owner, minlength=mesh.n_points)
+    mean = np.stack([np.bincount(owner, x[:, k], mesh.n_points) for k in range(2)], 1)
+    mean /= count[:, None]
+    sq = np.stack([np.bincount(owner, x[:, k] ** 2, mesh.n_points) for k in range(2)], 1)
+    se = np.sqrt(np.maximum(sq / count[:, None] - mean**2, 0) / count[:, None])
+    assert np.all(np.abs(np.asarray(new) - mean) <= 5 * se + 1e-12)
+    assert np.abs(np.asarray(new) - np.asarray(mesh.points)).max() > 10 * se.max()
     interior_only = dm.CVTEnergy()
     kept = np.asarray(interior_only.update(mesh))[~interior(mesh)]
     assert np.array_equal(kept, np.asarray(mesh.points)[~interior(mesh)])
@@ -432,7 +483,7 @@ def test_cvt_density_parameter_gradient():
     rho = dm.TanhFront(normal=(1.0, 0.3), offset=0.5, width=0.1, low=1.0, high=5.0)
 
     def f(r):
-        return dm.CVTEnergy(rho=r, domain=dm.unit_square(), degree=8)(mesh.points, mesh)
+        return dm.CVTEnergy(rho=r, domain=dm.unit_square(), quad_degree=8)(mesh.points, mesh)
 
     g = jax.grad(f)(rho)
     h = 1e-6

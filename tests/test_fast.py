@@ -121,10 +121,11 @@ def test_evaluate_fast_equals_reference(mesh, energy):
     kw = dict(domain=dm.unit_square(), max_steps=3)
     fast = make_optimizer(mesh, energy, **kw)
     ref = make_optimizer(mesh, energy, fast=False, **kw)
-    assert fast._fast_odt or fast._fast_cvt
-    assert not (ref._fast_odt or ref._fast_cvt)
-    ef, gf, df = eqx.filter_jit(lambda o, m: o._evaluate(m, True))(fast, mesh)
-    er, gr, dr = eqx.filter_jit(lambda o, m: o._evaluate(m, True))(ref, mesh)
+    # the energy has its own fused kernel, and only the fast optimizer calls it
+    assert type(fast.energy).value_grad_update is not dm.AbstractEnergy.value_grad_update
+    assert fast.problem.fast and not ref.problem.fast
+    ef, gf, df = eqx.filter_jit(lambda o, m: o.problem.evaluate(m, True))(fast, mesh)
+    er, gr, dr = eqx.filter_jit(lambda o, m: o.problem.evaluate(m, True))(ref, mesh)
     assert rel(ef, er) <= 1e-12
     assert rel(gf, gr) <= 1e-12
     assert rel(df, dr) <= 1e-12

@@ -93,7 +93,7 @@ def test_density_concentrates_vertices_like_rho_to_the_half():
     rho = dm.TanhFront(normal=(1.0, 0.0), offset=0.5, width=0.02, low=1.0, high=16.0)
     domain = dm.unit_square()
     mesh = dm.initial_mesh(domain, 400, kind="jittered", seed=2)
-    sol = dm.optimize(mesh, "cvt", max_steps=200, domain=domain, rho=rho, rtol=1e-7, degree=6)
+    sol = dm.optimize(mesh, "cvt", max_steps=200, domain=domain, rho=rho, rtol=1e-7, quad_degree=6)
     valid_history(sol)
     x = np.asarray(sol.mesh.points)[:, 0]
     inner = np.asarray(sol.mesh.vertex_kind) == K.INTERIOR
@@ -157,7 +157,7 @@ def test_max_steps_result_and_history_shape(square_mesh):
     sol = dm.optimize(square_mesh, "odt", max_steps=3, rtol=1e-15)
     assert sol.result == dm.Result.MAX_STEPS_REACHED and sol.n_steps == 3
     assert all(len(v) == 4 for v in sol.history.values())
-    assert set(sol.history) == set(dm._solve.HISTORY_KEYS)
+    assert set(sol.history) == set(dm.HISTORY_KEYS)
 
 
 def test_chunks_compile_once_and_match_one_call(square_mesh):
@@ -173,9 +173,9 @@ def test_chunks_compile_once_and_match_one_call(square_mesh):
         carry = run(opt, carry, jnp.int32(stop))
     # the raw loop does not renumber the vertices; optimize(reorder=False) neither
     whole = dm.optimize(square_mesh, "odt", max_steps=12, reorder=False)
-    assert np.array_equal(np.asarray(carry["mesh"].triangles), np.asarray(whole.mesh.triangles))
+    assert np.array_equal(np.asarray(carry.mesh.triangles), np.asarray(whole.mesh.triangles))
     assert np.allclose(
-        np.asarray(carry["mesh"].points), np.asarray(whole.mesh.points), rtol=0, atol=1e-15
+        np.asarray(carry.mesh.points), np.asarray(whole.mesh.points), rtol=0, atol=1e-15
     )
     seen = []
     dm.optimize(square_mesh, "odt", max_steps=12, chunk=4, progress=lambda k, e: seen.append(k))
@@ -187,12 +187,21 @@ def test_vmap_over_meshes_equals_loop():
     opt = dm.make_optimizer(meshes[0], "odt", max_steps=15)
     batch = jax.tree.map(lambda *x: jnp.stack(x), *meshes)
     solve = eqx.filter_jit(lambda m: opt.solve(m))
-    bm, bres, bk, _ = eqx.filter_jit(lambda b: jax.vmap(lambda m: opt.solve(m))(b))(batch)
+    batched = eqx.filter_jit(lambda b: jax.vmap(lambda m: opt.solve(m))(b))(batch)
+    bm, bres, bk = batched.mesh, batched.result, batched.n_steps
     for i, m in enumerate(meshes):
-        om, ores, ok, _ = solve(m)
+        one = solve(m)
+        assert isinstance(one, dm.Solution)
+        om, ores, ok = one.mesh, one.result, one.n_steps
         assert int(bres[i]) == int(ores) and int(bk[i]) == int(ok)
         assert np.array_equal(np.asarray(bm.triangles[i]), np.asarray(om.triangles))
         assert np.allclose(np.asarray(bm.points[i]), np.asarray(om.points), rtol=0, atol=1e-14)
+        # the same Solution as optimize (which trims the history to n_steps + 1)
+        ref = dm.optimize(m, "odt", max_steps=15, reorder=False)
+        assert ref.n_steps == int(ok) and ref.result == int(ores)
+        n = ref.n_steps + 1
+        for key in dm.HISTORY_KEYS:
+            assert np.allclose(np.asarray(one.history[key][:n]), ref.history[key], atol=1e-14)
 
 
 @pytest.mark.parametrize(
@@ -278,7 +287,7 @@ def test_jaxopt_lbfgs_cross_check():
         fix_boundary=True,
         flip="never",
     )
-    pts, e = dm.jaxopt_minimize(mesh, dm.ODTEnergy(rho=rho))
+    pts, e = dm.internal.jaxopt_minimize(mesh, dm.ODTEnergy(rho=rho))
     assert float(e) == pytest.approx(float(sol.history["energy"][-1]), rel=1e-10)
     assert float(jnp.abs(pts - sol.mesh.points).max()) < 1e-6
 
@@ -291,14 +300,14 @@ class _NaNAfterMoving(dm.AbstractEnergy):
     start: jax.Array
     limit: float
     rho: dm.AbstractDensity
-    degree: int = eqx.field(static=True)
+    quad_degree: int = eqx.field(static=True)
 
     def __init__(self, mesh, limit):
         self.inner = dm.ODTEnergy()
         self.start = mesh.points
         self.limit = limit
         self.rho = self.inner.rho
-        self.degree = self.inner.degree
+        self.quad_degree = self.inner.quad_degree
 
     def __call__(self, points, mesh):
         e = self.inner(points, mesh)

@@ -7,14 +7,18 @@ classes implement them and are not subclassed further.
 from __future__ import annotations
 
 import abc
+import copy
+import warnings
+from typing import ClassVar
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._density import AbstractDensity, Uniform, as_density, check_density
+from .._fast import odt_closed_form_fused
 from .._functions import (
     AbstractConvexFunction,
     QuadraticForm,
@@ -27,21 +31,50 @@ from .._metrics import count_inverted
 from .._quadrature import quadrature_points
 from .._voronoi import VoronoiCells, default_clip_capacity, halfplanes
 from ._cvt import cvt_fan_energy, cvt_fan_terms, cvt_gradient, cvt_terms
-from ._odt import odt_energy, odt_update
+from ._odt import _uses_closed_form, odt_energy_of_triangles, odt_update
 
 
 class AbstractEnergy(eqx.Module):
     """A mesh energy $E(P)$ at fixed connectivity, differentiable in the points and in the
     parameters of its density (and convex function).
 
-    Call `energy(points, mesh)` for the value at `points` with the connectivity of `mesh`,
-    `energy.value(mesh)` at the mesh's own points, `energy.update(mesh)` for the method's
-    closed-form fixed-point map (ODT update / Lloyd), and `energy.validate(mesh)` for the
-    host-side input checks.
+    Every energy takes `(points, mesh)`: `energy(points, mesh)` is the value at `points`
+    with the connectivity of `mesh`, `energy.value(mesh)` the value at the mesh's own
+    points, `energy.gradient(mesh)` its gradient in the points, `energy.update(mesh)` the
+    closed-form fixed-point map (ODT update / Lloyd), `energy.value_grad_update(mesh)`
+    all three in one evaluation (what the optimisation loop calls), and
+    `energy.validate(mesh)` the host-side input checks.
+
+    **To add an energy:** subclass, declare the fields `rho` and `quad_degree`, implement
+    `__call__` and `update`. `value_grad_update` defaults to `jax.value_and_grad` plus
+    `update`; override it with a fused kernel to give the energy a fast path (the loop
+    needs no change). Override `check` for extra input checks.
     """
 
     rho: eqx.AbstractVar[AbstractDensity]
-    degree: eqx.AbstractVar[int]
+    quad_degree: eqx.AbstractVar[int]
+
+    fixed_point_method: ClassVar[str | None] = None
+    """The name of the method that steps to `update` (`None`: no such method)."""
+    needs_delaunay: ClassVar[bool] = False
+    """Whether the energy is only defined on the Delaunay mesh (then `flip="never"` is
+    refused)."""
+    fixes_boundary_by_default: ClassVar[bool] = False
+    """The default of `fix_boundary` in `optimize`."""
+    order_invariant: ClassVar[bool] = False
+    """Whether the value is independent of the vertex numbering (then `optimize` may
+    renumber the vertices for memory locality)."""
+
+    @property
+    def lift(self) -> AbstractConvexFunction:
+        """The convex $u$ whose lifted Delaunay triangulation $DT_u$ the loop keeps
+        (``002_37b963742fc69a97.txt`` §2); $\\|x\\|^2$ (the ordinary Delaunay) by default."""
+        return SquaredNorm()
+
+    def for_mesh(self, mesh: Mesh) -> AbstractEnergy:
+        """This energy specialised on the host to a start mesh (default: itself). The
+        loop compiles the specialised energy."""
+        return self
 
     @abc.abstractmethod
     def __call__(self, points: Float[ArrayLike, "n_points 2"], mesh: Mesh) -> Float[Array, ""]:
@@ -51,23 +84,82 @@ class AbstractEnergy(eqx.Module):
     def update(self, mesh: Mesh) -> Float[Array, "n_points 2"]:
         """The closed-form fixed-point map applied to every vertex (fixed connectivity)."""
 
+    def value_grad_update(
+        self, mesh: Mesh, *, fixed_boundary: bool = False, with_update: bool = True
+    ) -> tuple[Float[Array, ""], Float[Array, "n_points 2"], Float[Array, "n_points 2"] | None]:
+        """`(E, ∇E, update)` at the mesh's points, in one evaluation where the energy has a
+        fused kernel.
+
+        **Arguments:** `mesh`; `fixed_boundary`: the caller keeps every boundary vertex
+        where it is, so the gradient rows of boundary vertices may be left inexact (a
+        fused kernel may then skip the open stars there); `with_update`: also return
+        `update(mesh)` (else `None`).
+
+        The default is `autodiff_value_grad_update`: `jax.value_and_grad` of `__call__`
+        and `update`. It is also the reference the fused overrides are tested against.
+        """
+        return autodiff_value_grad_update(self, mesh, with_update=with_update)
+
     def value(self, mesh: Mesh) -> Float[Array, ""]:
         """$E$ at the mesh's own points."""
         return self(mesh.points, mesh)
+
+    def gradient(self, mesh: Mesh) -> Float[Array, "n_points 2"]:
+        """$\\nabla_P E$ at the mesh's own points (every row exact)."""
+        return self.value_grad_update(mesh, with_update=False)[1]
 
     def validate(self, mesh: Mesh) -> None:
         """Raise `ValueError` for inputs the energy is not defined on.
 
         Checks: no inverted or degenerate triangle; $\\rho$ finite and non-negative at the
-        vertices and quadrature points of every triangle; for the ODT energy, $u$ convex
-        (non-negative Hessian eigenvalues) at the vertices and triangle centroids.
+        vertices and quadrature points of every triangle; then the energy's own `check`
+        (for the ODT energy: $u$ convex at the vertices and triangle centroids).
         """
         n_bad = int(count_inverted(mesh))
         if n_bad:
             raise ValueError(f"`mesh` has {n_bad} inverted or degenerate triangles.")
-        x, _ = quadrature_points(mesh.points, mesh.triangles, max(self.degree, 1))
+        x, _ = quadrature_points(mesh.points, mesh.triangles, max(self.quad_degree, 1))
         pts = np.concatenate([np.asarray(mesh.points), np.asarray(x).reshape(-1, 2)])
         check_density(self.rho, pts, "rho")
+        self.check(mesh)
+
+    def check(self, mesh: Mesh) -> None:
+        """Energy-specific host-side checks, run last by `validate` (default: none)."""
+
+    @property
+    def degree(self) -> int:
+        """Deprecated alias of `quad_degree`."""
+        _deprecated("`degree`", "`quad_degree`")
+        return self.quad_degree
+
+
+def autodiff_value_grad_update(energy: AbstractEnergy, mesh: Mesh, *, with_update: bool = True):
+    """`(E, ∇E, update or None)` by `jax.value_and_grad` of `energy(points, mesh)` and
+    `energy.update(mesh)`: the default of `AbstractEnergy.value_grad_update` and the
+    reference for its fused overrides (`optimize(..., fast=False)`)."""
+    e, g = jax.value_and_grad(energy)(mesh.points, mesh)
+    return e, g, energy.update(mesh) if with_update else None
+
+
+def _deprecated(old: str, new: str) -> None:
+    warnings.warn(
+        f"{old} is deprecated; use {new} (the old name goes in the next release).",
+        DeprecationWarning,
+        stacklevel=3,
+    )
+
+
+def _quad_degree(quad_degree, degree, default: int) -> int:
+    """The quadrature degree from `quad_degree` or the deprecated `degree` keyword."""
+    if degree is not None:
+        _deprecated("the `degree` keyword", "`quad_degree`")
+        if quad_degree is not None:
+            raise ValueError("pass `quad_degree` only (`degree` is its deprecated alias).")
+        quad_degree = degree
+    quad_degree = default if quad_degree is None else quad_degree
+    if not isinstance(quad_degree, int) or isinstance(quad_degree, bool) or quad_degree < 1:
+        raise ValueError(f"`quad_degree` must be a positive integer, got {quad_degree!r}.")
+    return quad_degree
 
 
 class ODTEnergy(AbstractEnergy):
@@ -75,34 +167,51 @@ class ODTEnergy(AbstractEnergy):
 
     ``000_6d9cd82716772d5f.txt`` "Optimal Delaunay triangulation" and "Generalization";
     ``002_37b963742fc69a97.txt`` Lemma 3.4. Closed form for $u=\\|x\\|^2$ and uniform
-    $\\rho$, quadrature of `degree` otherwise.
+    $\\rho$, quadrature of `quad_degree` otherwise.
 
     **Arguments:** `u`: convex function (`None`: $\\|x\\|^2$; a matrix $H$; a callable);
-    `rho`: density (`None`: 1; a number; an `AbstractDensity`; a callable); `degree`:
-    quadrature degree.
+    `rho`: density (`None`: 1; a number; an `AbstractDensity`; a callable); `quad_degree`:
+    quadrature degree (`degree` is its deprecated alias).
     """
 
     u: AbstractConvexFunction
     rho: AbstractDensity
-    degree: int = eqx.field(static=True)
+    quad_degree: int = eqx.field(static=True)
 
-    def __init__(self, u=None, rho=None, degree: int = 6):
+    fixed_point_method: ClassVar[str | None] = "odt-fixed-point"
+    fixes_boundary_by_default: ClassVar[bool] = True
+    order_invariant: ClassVar[bool] = True
+
+    def __init__(self, u=None, rho=None, *, quad_degree: int | None = None, degree=None):
         self.u = as_convex_function(u)
         self.rho = as_density(rho)
-        if not isinstance(degree, int) or degree < 1:
-            raise ValueError(f"`degree` must be a positive integer, got {degree!r}.")
-        self.degree = degree
+        self.quad_degree = _quad_degree(quad_degree, degree, 6)
+
+    @property
+    def lift(self) -> AbstractConvexFunction:
+        """$u$ itself: the connectivity is the function-dependent $DT_u$."""
+        return self.u
 
     def __call__(self, points, mesh):
-        return odt_energy(points, mesh.triangles, self.u, self.rho, self.degree)
+        return odt_energy_of_triangles(points, mesh.triangles, self.u, self.rho, self.quad_degree)
 
     def update(self, mesh):
         rho = None if isinstance(self.rho, Uniform) else self.rho
         at_boundary = jnp.any(mesh.neighbors < 0, axis=1)
         return odt_update(mesh.points, mesh.triangles, self.u, rho, boundary_triangles=at_boundary)
 
-    def validate(self, mesh):
-        super().validate(mesh)
+    def value_grad_update(self, mesh, *, fixed_boundary=False, with_update=True):
+        """The fused closed-form kernel (`internal.odt_closed_form_fused`: one pass, one
+        scatter) for $u = \\|x\\|^2$ and uniform $\\rho$ when the boundary is fixed (its
+        gradient is exact at interior vertices only); autodiff otherwise."""
+        if fixed_boundary and _uses_closed_form(self.u, self.rho):
+            bnd = jnp.any(mesh.neighbors < 0, axis=1)
+            e, g, u = odt_closed_form_fused(mesh.points, mesh.triangles, bnd)
+            return self.rho.value * e, self.rho.value * g, u if with_update else None
+        return autodiff_value_grad_update(self, mesh, with_update=with_update)
+
+    def check(self, mesh):
+        """$u$ convex (non-negative Hessian eigenvalues) at the vertices and centroids."""
         if isinstance(self.u, SquaredNorm | QuadraticForm):
             return  # convex by construction (QuadraticForm checks H > 0)
         p = np.asarray(mesh.points)
@@ -130,18 +239,22 @@ class CVTEnergy(AbstractEnergy):
 
     Two exact algorithms give the same values (tested to 1e-12):
 
-    - `"fan"` (default): each triangle's signed share of its three cells, summed per
-      vertex; only triangles whose circumcenter leaves $\\Omega$ are clipped
-      (`fan_moments`). Needs the mesh to cover $\\Omega$ (its boundary on $\\partial\\Omega$,
-      checked under jit), at most `clip_capacity` clipped triangles (default
-      `default_clip_capacity(T)`, checked under jit), and has no degree limit.
+    - `"fan"`: each triangle's signed share of its three cells, summed per vertex; only
+      triangles whose circumcenter leaves $\\Omega$ are clipped (`internal.fan_moments`).
+      Exact when the mesh covers $\\Omega$ (its boundary on $\\partial\\Omega$) and at
+      most `clip_capacity` triangles are clipped (default
+      `internal.default_clip_capacity(T)`); NaN otherwise. No degree limit.
     - `"polygon"`: the cell polygons (`voronoi_cells`) clipped one by one; also when the
       sites do not reach $\\partial\\Omega$. Vertex degree is limited by `max_degree`.
+    - `"auto"` (default): the fan where it is exact, else the polygons (under `jit` both
+      are compiled and a `lax.cond` picks one; `optimize` picks one on the host from the
+      start mesh, so its loop compiles only that one).
 
-    **Arguments:** `rho`: density; `domain`: a convex `Polygon` or `None`; `algorithm`:
-    `"fan"` or `"polygon"`; `max_degree`: ring capacity of the polygon algorithm;
-    `degree`: quadrature degree (unused for uniform $\\rho$ by the fan, which is closed
-    form); `clip_capacity`: static bound of the fan algorithm.
+    **Arguments:** `rho`: density; `domain`: a convex `Polygon` or `None`; `quad_degree`:
+    quadrature degree (unused for uniform $\\rho$ by the fan, which is closed form;
+    `degree` is its deprecated alias); `algorithm`: `"auto"`, `"fan"` or `"polygon"`;
+    `max_degree`: the largest vertex degree the polygon algorithm holds; `clip_capacity`:
+    static bound of the fan algorithm.
     """
 
     rho: AbstractDensity
@@ -149,52 +262,61 @@ class CVTEnergy(AbstractEnergy):
     domain_area: float | None = eqx.field(static=True)
     algorithm: str = eqx.field(static=True)
     max_degree: int = eqx.field(static=True)
-    degree: int = eqx.field(static=True)
+    quad_degree: int = eqx.field(static=True)
     clip_capacity: int | None = eqx.field(static=True)
+
+    fixed_point_method: ClassVar[str | None] = "cvt-lloyd"
+    needs_delaunay: ClassVar[bool] = True
+    order_invariant: ClassVar[bool] = True
 
     def __init__(
         self,
         rho=None,
         domain=None,
-        max_degree: int = 16,
-        degree: int = 4,
         *,
-        algorithm: str = "fan",
+        quad_degree: int | None = None,
+        algorithm: str = "auto",
+        max_degree: int = 16,
         clip_capacity: int | None = None,
+        degree=None,
     ):
         self.rho = as_density(rho)
         self.edges = None if domain is None else halfplanes(domain)
         self.domain_area = None if domain is None else float(domain.area)
-        if algorithm not in ("fan", "polygon"):
-            raise ValueError(f"`algorithm` must be 'fan' or 'polygon', got {algorithm!r}.")
+        if algorithm not in CVT_ALGORITHMS:
+            raise ValueError(f"`algorithm` must be one of {CVT_ALGORITHMS}, got {algorithm!r}.")
         if not isinstance(max_degree, int) or max_degree < 3:
             raise ValueError(f"`max_degree` must be an integer >= 3, got {max_degree!r}.")
-        if not isinstance(degree, int) or degree < 1:
-            raise ValueError(f"`degree` must be a positive integer, got {degree!r}.")
         if clip_capacity is not None and (not isinstance(clip_capacity, int) or clip_capacity < 1):
             raise ValueError(
                 f"`clip_capacity` must be a positive integer or None, got {clip_capacity!r}."
             )
         self.algorithm = algorithm
         self.max_degree = max_degree
-        self.degree = degree
+        self.quad_degree = _quad_degree(quad_degree, degree, 4)
         self.clip_capacity = clip_capacity
 
-    def terms(self, points, mesh: Mesh):
-        """`(cells, mass, centroid, energy)` per site (see `cvt_terms`; `cells` is `None`
-        for the fan algorithm)."""
-        if self.algorithm == "fan":
-            n_clipped, mass, centroid, energy = cvt_fan_terms(
-                points, mesh, self.rho, self.edges, self.degree, self.clip_capacity
-            )
-            if self.edges is not None:
-                ok = self._fan_ok(points, mesh, n_clipped)
-                mass = jnp.where(ok, mass, jnp.nan)
-                energy = jnp.where(ok, energy, jnp.nan)
-                centroid = jnp.where(ok, centroid, jnp.nan)
-            return None, mass, centroid, energy
+    # -- which algorithm ---------------------------------------------------------------
+
+    @property
+    def _fan_only(self) -> bool:
+        # without a domain the fan needs no coverage, so "auto" is the fan
+        return self.algorithm == "fan" or (self.algorithm == "auto" and self.edges is None)
+
+    def for_mesh(self, mesh: Mesh) -> CVTEnergy:
+        """This energy with `algorithm="auto"` resolved on the host for `mesh`: `"fan"`
+        where its moments are exact for the mesh, else `"polygon"`."""
+        if self.algorithm != "auto":
+            return self
+        fan = self._fan_only or bool(self._fan_ok(mesh.points, mesh, self.clipped_count(mesh)))
+        # a static field, so not reachable by `eqx.tree_at`: set it on a copy
+        out = copy.copy(self)
+        object.__setattr__(out, "algorithm", "fan" if fan else "polygon")
+        return out
+
+    def _polygon_terms(self, points, mesh):
         cells, mass, centroid, energy = cvt_terms(
-            points, mesh, self.rho, self.edges, self.max_degree, self.degree
+            points, mesh, self.rho, self.edges, self.max_degree, self.quad_degree
         )
         energy = eqx.error_if(
             energy,
@@ -203,21 +325,106 @@ class CVTEnergy(AbstractEnergy):
         )
         return cells, mass, centroid, energy
 
-    def validate(self, mesh):
-        """Also: for the fan algorithm in a domain, the mesh must cover $\\Omega$ and fit
-        `clip_capacity`."""
-        super().validate(mesh)
-        if self.algorithm != "fan" or self.edges is None:
+    # -- values --------------------------------------------------------------------------
+
+    def terms(self, points, mesh: Mesh):
+        """`(cells, mass, centroid, energy)` per site (see `cvt_terms`; `cells` is `None`
+        unless the polygon algorithm is used)."""
+        if self.algorithm == "polygon":
+            return self._polygon_terms(points, mesh)
+        n_clipped, mass, centroid, energy = cvt_fan_terms(
+            points, mesh, self.rho, self.edges, self.quad_degree, self.clip_capacity
+        )
+        if self.edges is None:
+            return None, mass, centroid, energy
+        ok = self._fan_ok(points, mesh, n_clipped)
+        if self.algorithm == "fan":
+            nan = lambda x: jnp.where(ok, x, jnp.nan)
+            return None, nan(mass), nan(centroid), nan(energy)
+        mass, centroid, energy = jax.lax.cond(
+            ok,
+            lambda: (mass, centroid, energy),
+            lambda: self._polygon_terms(points, mesh)[1:],
+        )
+        return None, mass, centroid, energy
+
+    def __call__(self, points, mesh):
+        points = jnp.asarray(points)
+        if self.algorithm != "polygon" and self.edges is not None:
+            energy, n_clipped = cvt_fan_energy(
+                points, mesh, self.rho, self.edges, self.quad_degree, self.clip_capacity
+            )
+            ok = self._fan_ok(points, mesh, n_clipped)
+            if self.algorithm == "fan":
+                return jnp.where(ok, energy, jnp.nan)
+            return jax.lax.cond(
+                ok, lambda: energy, lambda: jnp.sum(self._polygon_terms(points, mesh)[3])
+            )
+        _, _, _, energy = self.terms(points, mesh)
+        return jnp.sum(energy)
+
+    def value_grad_update(self, mesh, *, fixed_boundary=False, with_update=True):
+        """One fan (or polygon) evaluation gives the energy, the seed's gradient
+        $2 m_i (p_i - c_i)$ and Lloyd's map $c_i$ together, when every site is free
+        (a convex `domain`); autodiff otherwise."""
+        if self.edges is None:
+            return autodiff_value_grad_update(self, mesh, with_update=with_update)
+        _, mass, centroid, terms = self.terms(mesh.points, mesh)
+        g = cvt_gradient(mesh.points, mass, centroid)
+        return jnp.sum(terms), g, centroid if with_update else None
+
+    def cells(self, mesh: Mesh) -> VoronoiCells:
+        """The (clipped) Voronoi cells of the mesh vertices, as polygons (for plotting and
+        inspection; always by the polygon algorithm)."""
+        cells = cvt_terms(
+            mesh.points, mesh, self.rho, self.edges, self.max_degree, self.quad_degree
+        )[0]
+        return eqx.error_if(
+            cells, jnp.any(cells.overflow), "a vertex has more incident triangles than max_degree"
+        )
+
+    def gradient(self, mesh: Mesh) -> Float[Array, "n_points 2"]:
+        """The seed's analytic gradient $2 m_i (p_i - c_i)$ (zero rows for the sites the
+        interior-cells variant excludes)."""
+        _, mass, centroid, _ = self.terms(mesh.points, mesh)
+        return cvt_gradient(mesh.points, mass, centroid)
+
+    def update(self, mesh):
+        """Lloyd's map $p_i \\leftarrow c_i$; excluded sites (interior mode) stay put."""
+        _, mass, centroid, _ = self.terms(mesh.points, mesh)
+        if self.edges is None:
+            free = mesh.vertex_kind == VertexKind.INTERIOR
+            return jnp.where(free[:, None], centroid, mesh.points)
+        return centroid
+
+    # -- checks ----------------------------------------------------------------------------
+
+    def check(self, mesh):
+        """For the fan algorithm in a domain: the mesh covers $\\Omega$ and fits
+        `clip_capacity`. For `"auto"` where the fan is not exact: the vertex degrees fit
+        `max_degree` (the polygon algorithm's bound)."""
+        if self.edges is None or self.algorithm == "polygon":
             return
         covered = float(self._covered_area(mesh.points, mesh))
+        n_clipped = int(self.clipped_count(mesh))
+        cap = self._capacity(mesh)
+        if self.algorithm == "auto":
+            if self._covers(covered) and n_clipped <= cap:
+                return
+            top = int(np.bincount(np.asarray(mesh.triangles).reshape(-1)).max())
+            if top > self.max_degree:
+                raise ValueError(
+                    f"a vertex of `mesh` has {top} incident triangles, more than "
+                    f"max_degree={self.max_degree} of the polygon algorithm (used because the "
+                    "mesh does not cover the domain); pass a larger `max_degree`."
+                )
+            return
         if not self._covers(covered):
             raise ValueError(
                 f"`mesh` covers an area of {covered:.12g}, not the domain's "
                 f"{self.domain_area:.12g}: CVTEnergy(algorithm='fan') needs the mesh boundary "
-                "on the domain boundary; use algorithm='polygon' for free sites."
+                "on the domain boundary; use algorithm='auto' or 'polygon' for free sites."
             )
-        n_clipped = int(self.clipped_count(mesh))
-        cap = self._capacity(mesh)
         if n_clipped > cap:
             raise ValueError(
                 f"{n_clipped} triangles of `mesh` have their circumcenter outside the domain, "
@@ -229,7 +436,7 @@ class CVTEnergy(AbstractEnergy):
         algorithm clips; compare with `clip_capacity`)."""
         if self.edges is None:
             return jnp.int32(0)
-        return cvt_fan_terms(mesh.points, mesh, self.rho, self.edges, self.degree, None)[0]
+        return cvt_fan_terms(mesh.points, mesh, self.rho, self.edges, self.quad_degree, None)[0]
 
     def _capacity(self, mesh: Mesh) -> int:
         if self.clip_capacity is None:
@@ -245,37 +452,54 @@ class CVTEnergy(AbstractEnergy):
 
     def _fan_ok(self, points, mesh, n_clipped):
         """Whether the fan algorithm's moments are exact: at most `clip_capacity` clipped
-        triangles, and the mesh covers $\\Omega$. Where not, the energy is NaN (an
-        optimisation then stops with `Result.NONFINITE`; `validate` explains)."""
+        triangles, and the mesh covers $\\Omega$."""
         return (n_clipped <= self._capacity(mesh)) & self._covers(self._covered_area(points, mesh))
 
-    def __call__(self, points, mesh):
-        points = jnp.asarray(points)
-        if self.algorithm == "fan" and self.edges is not None:
-            energy, n_clipped = cvt_fan_energy(
-                points, mesh, self.rho, self.edges, self.degree, self.clip_capacity
-            )
-            return jnp.where(self._fan_ok(points, mesh, n_clipped), energy, jnp.nan)
-        _, _, _, energy = self.terms(points, mesh)
-        return jnp.sum(energy)
 
-    def cells(self, mesh: Mesh) -> VoronoiCells:
-        """The (clipped) Voronoi cells of the mesh vertices, as polygons (for plotting and
-        inspection; always by the polygon algorithm)."""
-        cells = cvt_terms(mesh.points, mesh, self.rho, self.edges, self.max_degree, self.degree)[0]
-        return eqx.error_if(
-            cells, jnp.any(cells.overflow), "a vertex has more incident triangles than max_degree"
-        )
+CVT_ALGORITHMS = ("auto", "fan", "polygon")
 
-    def gradient(self, mesh: Mesh) -> Float[Array, "n_points 2"]:
-        """The analytic gradient $2 m_i (p_i - c_i)$ (zero rows for excluded sites)."""
-        _, mass, centroid, _ = self.terms(mesh.points, mesh)
-        return cvt_gradient(mesh.points, mass, centroid)
 
-    def update(self, mesh):
-        """Lloyd's map $p_i \\leftarrow c_i$; excluded sites (interior mode) stay put."""
-        _, mass, centroid, _ = self.terms(mesh.points, mesh)
-        if self.edges is None:
-            free = mesh.vertex_kind == VertexKind.INTERIOR
-            return jnp.where(free[:, None], centroid, mesh.points)
-        return centroid
+def odt_energy(
+    points: Float[ArrayLike, "n_points 2"],
+    mesh: Mesh | Int[ArrayLike, "n_triangles 3"],
+    u=None,
+    rho=None,
+    quad_degree: int = 6,
+    *,
+    degree=None,
+) -> Float[Array, ""]:
+    """The ODT energy $E(P; \\mathcal{T}, u, \\rho) = \\sum_\\tau \\int_\\tau (u_I - u)\\rho\\,dx$
+    at `points` with the connectivity of `mesh`: the functional twin of `ODTEnergy`.
+
+    Closed form for $u = \\|x\\|^2$ with uniform $\\rho$, quadrature of `quad_degree`
+    otherwise (``002_37b963742fc69a97.txt`` Lemma 3.4). Differentiable in `points` and in
+    the parameters of `u` and `rho`.
+
+    **Arguments:** `points` `(N, 2)`; `mesh` (a `Mesh`; a `(T, 3)` triangle array is
+    accepted, deprecated); `u`, `rho` as `ODTEnergy`; `quad_degree`.
+    """
+    if not isinstance(mesh, Mesh):
+        _deprecated("odt_energy(points, triangles, ...)", "odt_energy(points, mesh, ...)")
+        q = _quad_degree(None, degree, quad_degree)
+        return odt_energy_of_triangles(points, mesh, as_convex_function(u), as_density(rho), q)
+    energy = ODTEnergy(
+        u, rho, quad_degree=None if degree is not None else quad_degree, degree=degree
+    )
+    return energy(points, mesh)
+
+
+def cvt_energy(
+    points: Float[ArrayLike, "n_points 2"],
+    mesh: Mesh,
+    rho=None,
+    domain=None,
+    quad_degree: int = 4,
+) -> Float[Array, ""]:
+    """The CVT energy $E(P) = \\sum_i \\int_{V_i \\cap \\Omega} \\rho\\,\\|x - p_i\\|^2 dx$ at
+    `points` with the (Delaunay) connectivity of `mesh`: the functional twin of
+    `CVTEnergy` (``000_6d9cd82716772d5f.txt`` "Centroidal Voronoi tessellation").
+
+    **Arguments:** `points` `(N, 2)`; `mesh`; `rho`, `domain` as `CVTEnergy` (`None`: the
+    interior-cells variant); `quad_degree`.
+    """
+    return CVTEnergy(rho, domain, quad_degree=quad_degree)(points, mesh)

@@ -23,7 +23,7 @@ from .._voronoi import cell_moments, fan_moments, voronoi_cells
 
 
 @eqx.filter_jit
-def cvt_terms(points, mesh: Mesh, rho, edges, max_degree: int, degree: int):
+def cvt_terms(points, mesh: Mesh, rho, edges, max_degree: int, quad_degree: int):
     """Per-site mass, centroid and energy term; sites that must be excluded get zeros.
 
     With `edges` (a convex domain) every site is free and its cell is clipped to
@@ -33,7 +33,7 @@ def cvt_terms(points, mesh: Mesh, rho, edges, max_degree: int, degree: int):
     # compiled call (and nested under an outer jit it is simply inlined)
     m = eqx.tree_at(lambda x: x.points, mesh, points)
     cells = voronoi_cells(m, edges, max_degree)
-    mass, first, energy = cell_moments(cells, m.points, rho, degree)
+    mass, first, energy = cell_moments(cells, m.points, rho, quad_degree)
     centroid = first / jnp.where(mass > 0, mass, 1.0)[:, None]
     centroid = jnp.where((mass > 0)[:, None], centroid, m.points)
     return cells, mass, centroid, energy
@@ -46,14 +46,16 @@ def cvt_gradient(
     return 2.0 * mass[:, None] * (points - centroid)
 
 
-def _fan(points, tri, nbr, rho, edges, degree: int, capacity):
+def _fan(points, tri, nbr, rho, edges, quad_degree: int, capacity):
     """`(n_clipped, mass, first, energy)` per site from `fan_moments`, with $\\rho$ scaled
     in closed form when uniform and hull sites zeroed in the mesh-smoothing variant."""
     if isinstance(rho, Uniform):
-        mass, first, energy, n_clipped = fan_moments(points, tri, None, edges, degree, capacity)
+        mass, first, energy, n_clipped = fan_moments(
+            points, tri, None, edges, quad_degree, capacity
+        )
         mass, first, energy = rho.value * mass, rho.value * first, rho.value * energy
     else:
-        mass, first, energy, n_clipped = fan_moments(points, tri, rho, edges, degree, capacity)
+        mass, first, energy, n_clipped = fan_moments(points, tri, rho, edges, quad_degree, capacity)
     if edges is None:
         # hull vertices have no cell in the mesh-smoothing variant
         k = jnp.arange(3)
@@ -67,21 +69,21 @@ def _fan(points, tri, nbr, rho, edges, degree: int, capacity):
 
 
 @eqx.filter_jit
-def cvt_fan_terms(points, mesh: Mesh, rho, edges, degree: int, capacity: int | None):
+def cvt_fan_terms(points, mesh: Mesh, rho, edges, quad_degree: int, capacity: int | None):
     """`cvt_terms` by the signed fan of each triangle (`fan_moments`): no cell polygons, no
-    degree limit, only triangles with a circumcenter outside $\\Omega$ clipped.
+    quad_degree limit, only triangles with a circumcenter outside $\\Omega$ clipped.
 
     **Returns:** `(n_clipped, mass, centroid, energy)`.
     """
     n_clipped, mass, first, energy = _fan(
-        points, mesh.triangles, mesh.neighbors, rho, edges, degree, capacity
+        points, mesh.triangles, mesh.neighbors, rho, edges, quad_degree, capacity
     )
     safe = jnp.where(mass > 0, mass, 1.0)
     centroid = jnp.where((mass > 0)[:, None], points + first / safe[:, None], points)
     return n_clipped, mass, centroid, energy
 
 
-def cvt_fan_energy(points, mesh: Mesh, rho, edges, degree: int, capacity: int | None):
+def cvt_fan_energy(points, mesh: Mesh, rho, edges, quad_degree: int, capacity: int | None):
     """$E$ by the fan algorithm with the derivative in the points set to the seed's
     $\\nabla_{p_i} E = 2 m_i (p_i - c_i)$ (``000_6d9cd82716772d5f.txt``, CVT).
 
@@ -96,18 +98,20 @@ def cvt_fan_energy(points, mesh: Mesh, rho, edges, degree: int, capacity: int | 
     **Returns:** `(energy, n_clipped)`.
     """
     dyn, static = eqx.partition(rho, eqx.is_inexact_array)
-    return _fan_energy(points, dyn, mesh.triangles, mesh.neighbors, edges, static, degree, capacity)
+    return _fan_energy(
+        points, dyn, mesh.triangles, mesh.neighbors, edges, static, quad_degree, capacity
+    )
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(5, 6, 7))
-def _fan_energy(points, dyn, tri, nbr, edges, static, degree, capacity):
+def _fan_energy(points, dyn, tri, nbr, edges, static, quad_degree, capacity):
     rho = eqx.combine(dyn, static)
-    n_clipped, _, _, energy = _fan(points, tri, nbr, rho, edges, degree, capacity)
+    n_clipped, _, _, energy = _fan(points, tri, nbr, rho, edges, quad_degree, capacity)
     return jnp.sum(energy), n_clipped
 
 
 @functools.partial(_fan_energy.defjvp, symbolic_zeros=True)
-def _fan_energy_jvp(static, degree, capacity, primals, tangents):
+def _fan_energy_jvp(static, quad_degree, capacity, primals, tangents):
     points, dyn, tri, nbr, edges = primals
     dp, ddyn, _, _, dedges = tangents
     if any(not isinstance(t, SymbolicZero) for t in jax.tree.leaves(dedges)):
@@ -115,7 +119,7 @@ def _fan_energy_jvp(static, degree, capacity, primals, tangents):
 
     def f(d):
         rho = eqx.combine(d, static)
-        n_clipped, _, first, energy = _fan(points, tri, nbr, rho, edges, degree, capacity)
+        n_clipped, _, first, energy = _fan(points, tri, nbr, rho, edges, quad_degree, capacity)
         return jnp.sum(energy), (first, n_clipped)
 
     is_zero = [isinstance(t, SymbolicZero) for t in jax.tree.leaves(ddyn)]

@@ -43,16 +43,16 @@ def odt_energy_quadrature(
     triangles: Int[ArrayLike, "n_triangles 3"],
     u: AbstractConvexFunction,
     rho: AbstractDensity,
-    degree: int = 6,
+    quad_degree: int = 6,
 ) -> Float[Array, ""]:
     """$E = \\sum_\\tau |\\tau| \\sum_q w_q \\,(u_I - u)(x_q)\\, \\rho(x_q)$ by
-    `triangle_quadrature(degree)`.
+    `triangle_quadrature(quad_degree)`.
 
     $u_I - u$ does not change when an affine function is added to $u$, so it is evaluated
     with the Bregman divergence $D_u(\\cdot, p_0)$ at the triangle's first vertex: the
     values stay local (small) and the energy translation invariant to rounding.
     """
-    bary, w = triangle_quadrature(degree)
+    bary, w = triangle_quadrature(quad_degree)
     p = jnp.asarray(points)[jnp.asarray(triangles)]  # (T, 3, 2)
     area = signed_areas(points, triangles)
     x = jnp.einsum("qk,tkd->tqd", bary, p)
@@ -63,24 +63,23 @@ def odt_energy_quadrature(
     return jnp.sum(area[:, None] * w[None, :] * gap * rho(x))
 
 
-def odt_energy(
+def odt_energy_of_triangles(
     points: Float[ArrayLike, "n_points 2"],
     triangles: Int[ArrayLike, "n_triangles 3"],
     u: AbstractConvexFunction | None = None,
     rho: AbstractDensity | None = None,
-    degree: int = 6,
+    quad_degree: int = 6,
 ) -> Float[Array, ""]:
-    """The ODT energy $E(P; \\mathcal{T}, u, \\rho) = \\sum_\\tau \\int_\\tau (u_I - u)\\rho\\,dx$.
+    """The ODT energy of a triangle array (the kernel of `ODTEnergy` and `odt_energy`).
 
     The closed form for $u = \\|x\\|^2$ with uniform $\\rho$ (scaled by its value),
-    quadrature of `degree` otherwise (``002_37b963742fc69a97.txt`` Lemma 3.4). Differentiable
-    in `points` and in the parameters of `u` and `rho`.
+    quadrature of `quad_degree` otherwise (``002_37b963742fc69a97.txt`` Lemma 3.4).
     """
     u = SquaredNorm() if u is None else u
     rho = Uniform(1.0) if rho is None else rho
     if _uses_closed_form(u, rho):
         return rho.value * odt_energy_closed_form(points, triangles)
-    return odt_energy_quadrature(points, triangles, u, rho, degree)
+    return odt_energy_quadrature(points, triangles, u, rho, quad_degree)
 
 
 def _area_gradients(p):

@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import diffmesh as dm
+from diffmesh import make_optimizer
 from diffmesh._fast import odt_closed_form_fused
-from diffmesh._solve import make_optimizer
 
 
 jax.config.update("jax_enable_x64", True)
@@ -58,7 +58,7 @@ def work(m, mv):
 single = work(mesh, moved)
 multi = work(sharded, sharded_moved)
 opt = make_optimizer(moved, "odt", max_steps=5, domain=dm.unit_square(), rtol=1e-14)
-solve = jax.jit(lambda m: opt.solve(m)[:3])
+solve = jax.jit(lambda m: (lambda s: (s.mesh, s.result, s.n_steps))(opt.solve(m)))
 s_mesh, s_res, s_k = solve(moved)
 m_mesh, m_res, m_k = solve(sharded_moved)
 

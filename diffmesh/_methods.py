@@ -1,0 +1,172 @@
+"""The methods of the loop: one interface, `init` and `step`, for the fixed points and the
+optimistix minimisers.
+
+The loop (`_solve.py`) owns termination, history and the last-valid-mesh rule; a method
+owns only how one iteration moves the points. Between the point updates a method flips
+the mesh by the problem's schedule (`Problem.flip_if_due`).
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+from typing import ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+
+from ._descent import diagonal_newton_direction, fixed_point_direction
+from ._problem import Problem
+from ._search import FeasibleBacktracking
+
+
+class Step(eqx.Module):
+    """What one iteration of a method reports to the loop."""
+
+    mesh: object
+    n_flips: jax.Array
+    energy: jax.Array
+    gradient: jax.Array
+    alpha: jax.Array
+    reset: jax.Array
+    state: object
+
+
+class AbstractMethod(eqx.Module):
+    """How one iteration moves the points.
+
+    `init(problem, mesh, evaluation)` gives the method's carry from the start mesh and
+    `problem.evaluate(mesh, with_update=self.needs_update)`; `step(problem, mesh, state,
+    energy, k)` does iteration `k` and returns a `Step`. `stall_patience` is the number of
+    iterations without progress after which the loop reports `Result.STALLED`.
+    """
+
+    stall_patience: eqx.AbstractClassVar[int]
+    needs_update: eqx.AbstractClassVar[bool]
+
+    @abc.abstractmethod
+    def init(self, problem: Problem, mesh, evaluation):
+        """The method's carry."""
+
+    @abc.abstractmethod
+    def step(self, problem: Problem, mesh, state, energy, k) -> Step:
+        """One iteration."""
+
+
+class FixedPoint(AbstractMethod):
+    """The energy's closed-form fixed-point map as a descent, with `FeasibleBacktracking`
+    (``000_6d9cd82716772d5f.txt``: the ODT iteration $p_i \\leftarrow p_i^*$ and Lloyd's
+    $p_i \\leftarrow c_i$, each step cut to validity and accepted only if the energy does
+    not increase; when rejected, the diagonally preconditioned gradient is tried).
+
+    The carry is `(gradient, direction)`, computed in the same evaluation as the energy
+    at the end of the previous iteration.
+    """
+
+    search: FeasibleBacktracking
+    stall_patience: ClassVar[int] = 1
+    needs_update: ClassVar[bool] = True
+
+    def init(self, problem, mesh, evaluation):
+        _, g, d = evaluation
+        return g, d
+
+    def step(self, problem, mesh, state, energy, k):
+        gradient, direction = state
+        keep = self.search.rejected(mesh, energy, gradient, direction)
+
+        # Both tries are one `lax.while_loop` around a single search, so the flip loop
+        # and the energy evaluation appear once in the compiled program (compile time).
+        def body(c):
+            tries, _ = c
+            d = jax.lax.cond(
+                tries == 0,
+                lambda: fixed_point_direction(direction),
+                lambda: diagonal_newton_direction(mesh, gradient),
+            )
+            return tries + 1, self.search.search(problem, mesh, d, energy, k, keep)
+
+        _, res = jax.lax.while_loop(
+            lambda c: (c[0] < 2) & ~c[1].accepted, body, (jnp.int32(0), keep)
+        )
+        return Step(
+            res.mesh,
+            res.n_flips,
+            res.energy,
+            res.gradient,
+            res.alpha,
+            jnp.asarray(False),
+            (res.gradient, res.direction),
+        )
+
+
+class _ArmijoGradientDescent(optx.AbstractGradientDescent):
+    """Steepest descent with a backtracking Armijo line search (optimistix's
+    `GradientDescent` uses a fixed learning rate, which could accept an inverted mesh)."""
+
+    rtol: float
+    atol: float
+    norm: Callable = optx.max_norm
+    descent: optx.SteepestDescent = optx.SteepestDescent()
+    search: optx.BacktrackingArmijo = optx.BacktrackingArmijo()
+
+
+def make_minimiser(method: str) -> optx.AbstractMinimiser:
+    """The optimistix minimiser of a method name. Its own tolerances are never met: the
+    loop decides termination."""
+    tol = dict(rtol=1e-14, atol=1e-300)
+    if method == "lbfgs":
+        return optx.LBFGS(**tol)
+    if method == "bfgs":
+        return optx.BFGS(**tol)
+    if method == "nonlinear-cg":
+        return optx.NonlinearCG(**tol)
+    if method == "gradient-descent":
+        return _ArmijoGradientDescent(**tol)
+    raise ValueError(f"no optimistix minimiser for method {method!r}.")
+
+
+class Minimiser(AbstractMethod):
+    """An optimistix minimiser of `Problem.objective`, driven through its `init` / `step`
+    API so that the mesh is flipped between steps.
+
+    Quasi-Newton memory after a flip: the objective is continuous across flips (see
+    `Problem.objective`), so `memory="keep"` keeps the curvature pairs; `"reset"`
+    re-initialises the solver after every pass that flipped (a baseline; the history
+    records each reset). Only the array part of the solver state travels in the carry;
+    its static part is rebuilt by tracing `init` and must not change between steps, as in
+    optimistix's own loop.
+    """
+
+    solver: optx.AbstractMinimiser
+    memory: str = eqx.field(static=True, default="keep")
+    stall_patience: ClassVar[int] = 20
+    needs_update: ClassVar[bool] = False
+
+    def _full_init(self, problem, y, mesh):
+        f_struct = jax.ShapeDtypeStruct((), y.dtype)
+        return self.solver.init(problem.objective, y, mesh, {}, f_struct, None, frozenset())
+
+    def _array_init(self, problem, y, mesh):
+        return eqx.filter(self._full_init(problem, y, mesh), eqx.is_array)
+
+    def init(self, problem, mesh, evaluation):
+        return mesh.points, self._array_init(problem, mesh.points, mesh)
+
+    def step(self, problem, mesh, state, energy, k):
+        y, arrays = state
+        old = mesh.points
+        static = eqx.partition(self._full_init(problem, y, mesh), eqx.is_array)[1]
+        full = eqx.combine(arrays, static)
+        y, full, _ = self.solver.step(problem.objective, y, mesh, {}, full, frozenset())
+        arrays = eqx.filter(full, eqx.is_array)
+        mesh = mesh.with_points(problem.project(mesh, y, old))
+        mesh, n_flips = problem.flip_if_due(mesh, k)
+        reset = jnp.asarray(False)
+        if self.memory == "reset":
+            reset = n_flips > 0
+            arrays = jax.lax.cond(reset, lambda: self._array_init(problem, y, mesh), lambda: arrays)
+        e, g, _ = problem.evaluate(mesh, with_update=False)
+        return Step(mesh, n_flips, e, g, jnp.asarray(1.0, old.dtype), reset, (y, arrays))

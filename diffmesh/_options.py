@@ -1,0 +1,130 @@
+"""`SolverOptions`: the options of the optimisation loop, validated once, in one place.
+
+The same object serves `make_optimizer` / `optimize` (keyword arguments) and the config
+schema (`diffmesh run`'s `solver.*` keys are its fields), so a default or a check exists
+exactly once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+
+FIXED_POINT_METHODS = ("odt-fixed-point", "cvt-lloyd", "fixed-point")
+SOLVER_METHODS = ("lbfgs", "bfgs", "nonlinear-cg", "gradient-descent")
+METHODS = FIXED_POINT_METHODS + SOLVER_METHODS
+FLIP_SCHEDULES = ("every", "interval", "violation", "never")
+MEMORY = ("keep", "reset")
+
+
+class OptionError(ValueError):
+    """A bad solver option; `name` is the option (the field of `SolverOptions`)."""
+
+    def __init__(self, name: str, message: str):
+        super().__init__(message)
+        self.name = name
+
+
+def _positive_int(name, value, minimum=1):
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        word = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+        raise OptionError(name, f"`{name}` must be {word}, got {value!r}.")
+
+
+def _choice(name, value, allowed):
+    if value not in allowed:
+        raise OptionError(name, f"`{name}` must be one of {allowed}, got {value!r}.")
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverOptions:
+    """How the loop runs; every field is checked when the object is made.
+
+    **Fields:**
+
+    - `max_steps`: iteration cap.
+    - `flip`: when to flip to the Delaunay ($DT_u$) connectivity: `"every"` iteration,
+      every `flip_every`-th (`"interval"`), when an edge is illegal (`"violation"`), or
+      `"never"` (not for CVT, whose cells are the Delaunay dual).
+    - `flip_every`: the interval of `flip="interval"`.
+    - `fix_boundary`: keep boundary vertices where they are (`None`: `True` for ODT, whose
+      energy with sliding vertices is lowered by flattening boundary triangles; `False`
+      for CVT).
+    - `memory`: quasi-Newton curvature pairs after a flip: `"keep"` (valid, the objective
+      is continuous across flips) or `"reset"` (re-initialise after every flipping pass).
+    - `safety`: the fraction of the largest non-inverting step a fixed-point step takes.
+    - `rtol`, `gtol`, `xtol`: stop when the relative energy change, the max-norm of the
+      projected gradient, or the largest displacement relative to the local edge length
+      is at most this (0 disables; at least one must be > 0).
+    - `quad_degree`: quadrature degree of an energy given by name (CVT with uniform
+      $\\rho$ uses `min(quad_degree, 4)`; its fan is closed form there).
+    - `max_degree`: vertex-degree bound of the CVT polygon algorithm.
+    - `capacity`: static candidate-buffer size of the flip loop (`None`: by the mesh size).
+    - `fast`: use the energy's `value_grad_update` (fused kernels where it has them);
+      `False` uses autodiff and `update` everywhere (the reference they are tested
+      against).
+    """
+
+    max_steps: int = 200
+    flip: str = "every"
+    flip_every: int = 1
+    fix_boundary: bool | None = None
+    memory: str = "keep"
+    safety: float = 0.9
+    rtol: float = 1e-10
+    gtol: float = 0.0
+    xtol: float = 0.0
+    quad_degree: int = 6
+    max_degree: int = 16
+    capacity: int | None = None
+    fast: bool = True
+
+    def __post_init__(self):
+        _positive_int("max_steps", self.max_steps)
+        _choice("flip", self.flip, FLIP_SCHEDULES)
+        _positive_int("flip_every", self.flip_every)
+        if self.fix_boundary is not None and not isinstance(self.fix_boundary, bool):
+            raise OptionError(
+                "fix_boundary",
+                f"`fix_boundary` must be True, False or None, got {self.fix_boundary!r}.",
+            )
+        _choice("memory", self.memory, MEMORY)
+        if not isinstance(self.safety, int | float) or not 0 < self.safety < 1:
+            raise OptionError("safety", f"`safety` must be in (0, 1), got {self.safety!r}.")
+        for name in ("rtol", "gtol", "xtol"):
+            val = getattr(self, name)
+            if (
+                not isinstance(val, int | float)
+                or isinstance(val, bool)
+                or not math.isfinite(val)
+                or val < 0
+            ):
+                raise OptionError(name, f"`{name}` must be a finite number >= 0, got {val!r}.")
+        if self.rtol <= 0 and self.gtol <= 0 and self.xtol <= 0:
+            raise OptionError("rtol", "at least one of `rtol`, `gtol`, `xtol` must be > 0.")
+        _positive_int("quad_degree", self.quad_degree)
+        _positive_int("max_degree", self.max_degree, 3)
+        if self.capacity is not None:
+            _positive_int("capacity", self.capacity)
+        if not isinstance(self.fast, bool):
+            raise OptionError("fast", f"`fast` must be True or False, got {self.fast!r}.")
+
+    @classmethod
+    def from_kwargs(cls, **kwargs) -> SolverOptions:
+        """`SolverOptions(**kwargs)`, with an unknown name reported as such (and the
+        deprecated `degree` taken as `quad_degree`)."""
+        if "degree" in kwargs:
+            import warnings
+
+            warnings.warn(
+                "the `degree` option is deprecated; use `quad_degree`.",
+                DeprecationWarning,
+                stacklevel=3,
+            )
+            kwargs["quad_degree"] = kwargs.pop("degree")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(kwargs) - names)
+        if unknown:
+            raise TypeError(f"unknown option(s) {unknown}; the options are {sorted(names)}.")
+        return cls(**kwargs)

@@ -1,0 +1,91 @@
+"""The line search of the fixed-point methods: cut to validity, flip, backtrack.
+
+A step never leaves an inverted triangle: it is limited by `max_feasible_step` (times a
+safety factor), and vertices whose triangles would block half a step wait; then it is
+halved until the energy of the flipped mesh does not increase.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ._boundary import feasible_steps, max_feasible_step
+
+
+class StepResult(eqx.Module):
+    """One accepted (or rejected) step: the new mesh and what the loop records."""
+
+    mesh: object
+    n_flips: jax.Array
+    energy: jax.Array
+    gradient: jax.Array
+    direction: jax.Array
+    alpha: jax.Array
+    accepted: jax.Array
+
+
+class FeasibleBacktracking(eqx.Module):
+    """Step along a direction, cut to keep every triangle valid, flipped to $DT_u$, and
+    backtracked (halving, at most 40 times) until the energy of the flipped mesh does not
+    increase.
+
+    The acceptance test is on the energy after the flips, the same function of the
+    points (the energy at the $DT_u$ connectivity) that the solver methods minimise;
+    flipping to $DT_u$ only lowers it (``002_37b963742fc69a97.txt`` §2), so a step that
+    lowers the energy at the old connectivity is accepted too.
+    """
+
+    safety: float
+    min_alpha: float = 1e-6
+    max_halvings: int = eqx.field(static=True, default=40)
+
+    def rejected(self, mesh, energy, gradient, direction) -> StepResult:
+        """The result of no step: the input mesh, energy and carried vectors."""
+        zero = jnp.zeros_like(energy)
+        return StepResult(mesh, jnp.int32(0), energy, gradient, direction, zero, jnp.asarray(False))
+
+    def search(self, problem, mesh, d, e0, k, keep: StepResult) -> StepResult:
+        """Search along `d` from `mesh` (energy `e0`) at iteration `k`; `keep` is
+        returned when no step is accepted."""
+        p, tri = mesh.points, mesh.triangles
+        # One vertex heading into a degenerate triangle must not stall all the others:
+        # vertices of triangles that would block a step of 1/2 wait this iteration.
+        roots = feasible_steps(p, tri, d)
+        blocking = self.safety * roots < 0.5
+
+        def wait(_):
+            hit = jnp.where(blocking[:, None], tri, p.shape[0]).reshape(-1)
+            held = jnp.zeros(p.shape[0], dtype=bool).at[hit].set(True, mode="drop")
+            dw = jnp.where(held[:, None], 0.0, d)
+            return dw, max_feasible_step(p, tri, dw)
+
+        d, amax = jax.lax.cond(jnp.any(blocking), wait, lambda _: (d, jnp.min(roots)), None)
+        alpha = jnp.minimum(1.0, self.safety * amax)
+        slack = 1e-14 * jnp.abs(e0)  # rounding: equal energies are not an increase
+
+        def attempt(a):
+            m = mesh.with_points(problem.project(mesh, p + a * d, p))
+            m, n_flips = problem.flip_if_due(m, k)
+            e, g, dn = problem.evaluate(m, with_update=True)
+            return m, n_flips, e, g, dn
+
+        def cond(c):
+            a, it, (_, _, e1, _, _) = c
+            return ((e1 > e0 + slack) | ~jnp.isfinite(e1)) & (it <= self.max_halvings)
+
+        def body(c):
+            a, it, _ = c
+            # the first pass tries alpha itself, then halves: one `attempt` in the
+            # program, not two
+            a = jnp.where(it == 0, a, 0.5 * a)
+            return a, it + 1, attempt(a)
+
+        never = (mesh, jnp.int32(0), jnp.asarray(jnp.inf, e0.dtype), keep.gradient, keep.direction)
+        alpha, _, out = jax.lax.while_loop(cond, body, (alpha, 0, never))
+        m, n_flips, e1, g1, d1 = out
+        ok = (e1 <= e0 + slack) & jnp.isfinite(e1) & (alpha >= self.min_alpha)
+        new = StepResult(m, n_flips, e1, g1, d1, alpha, ok)
+        old = eqx.tree_at(lambda r: (r.energy, r.accepted), keep, (e0, ok))
+        return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
