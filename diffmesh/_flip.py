@@ -231,15 +231,7 @@ def _flip_pass(
     holds = jnp.any(other == e0, axis=-1) & jnp.any(other == e1, axis=-1)
     fixed = jnp.where(moved & ~holds, partner[xs], x)
     nbr = nbr.at[jnp.where(keep, rows, T)].set(fixed, mode="drop")
-    new = Mesh(
-        points=mesh.points,
-        triangles=tri,
-        neighbors=nbr,
-        constrained=con,
-        vertex_kind=mesh.vertex_kind,
-        vertex_segment=mesh.vertex_segment,
-        segments=mesh.segments,
-    )
+    new = mesh.replace(triangles=tri, neighbors=nbr, constrained=con)
     if candidates is None:
         return new, n_sel
     # The points do not move while flipping, so only edges of the rewritten rows and of

@@ -18,6 +18,7 @@ Conventions (``000_6d9cd82716772d5f.txt`` "Definition" of a triangulation):
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 
 import equinox as eqx
@@ -88,6 +89,11 @@ class Mesh(eqx.Module):
         if points.shape != self.points.shape:
             raise ValueError(f"`points` must have shape {self.points.shape}, got {points.shape}.")
         return eqx.tree_at(lambda m: m.points, self, points)
+
+    def replace(self, **fields) -> Mesh:
+        """The same mesh with some fields replaced (no validation: for code that keeps the
+        invariants, such as flips and renumberings)."""
+        return dataclasses.replace(self, **fields)
 
     def edges(self) -> np.ndarray:
         """Unique undirected edges `(n_edges, 2)`, smaller index first (host NumPy)."""
@@ -241,14 +247,13 @@ def spatial_order(mesh: Mesh) -> tuple[Mesh, np.ndarray]:
     t_rank[t_order] = np.arange(t_order.size)
     nbr = np.asarray(mesh.neighbors)[t_order]
     nbr = np.where(nbr >= 0, t_rank[np.maximum(nbr, 0)], -1)
-    out = Mesh(
+    out = mesh.replace(
         points=jnp.asarray(pts[order]),
         triangles=jnp.asarray(tri[t_order], dtype=jnp.int32),
         neighbors=jnp.asarray(nbr, dtype=jnp.int32),
         constrained=jnp.asarray(np.asarray(mesh.constrained)[t_order]),
         vertex_kind=jnp.asarray(np.asarray(mesh.vertex_kind)[order]),
         vertex_segment=jnp.asarray(np.asarray(mesh.vertex_segment)[order]),
-        segments=mesh.segments,
     )
     return out, order
 
@@ -262,14 +267,11 @@ def restore_order(mesh: Mesh, order: np.ndarray) -> Mesh:
     kind[order] = np.asarray(mesh.vertex_kind)
     seg = np.empty(n, dtype=np.int32)
     seg[order] = np.asarray(mesh.vertex_segment)
-    return Mesh(
+    return mesh.replace(
         points=jnp.asarray(pts),
         triangles=jnp.asarray(order[np.asarray(mesh.triangles)], dtype=jnp.int32),
-        neighbors=mesh.neighbors,
-        constrained=mesh.constrained,
         vertex_kind=jnp.asarray(kind),
         vertex_segment=jnp.asarray(seg),
-        segments=mesh.segments,
     )
 
 

@@ -15,6 +15,8 @@ them and the same code runs (benchmarks/README.md, "Devices").
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
@@ -59,12 +61,12 @@ def shard_mesh(mesh: Mesh, devices=None) -> Mesh:
         )
     split = NamedSharding(dmesh, PartitionSpec(TRIANGLE_AXIS))
     whole = NamedSharding(dmesh, PartitionSpec())
-    return Mesh(
-        points=jax.device_put(mesh.points, whole),
-        triangles=jax.device_put(mesh.triangles, split),
-        neighbors=jax.device_put(mesh.neighbors, split),
-        constrained=jax.device_put(mesh.constrained, split),
-        vertex_kind=jax.device_put(mesh.vertex_kind, whole),
-        vertex_segment=jax.device_put(mesh.vertex_segment, whole),
-        segments=jax.device_put(mesh.segments, whole),
+    per_triangle = ("triangles", "neighbors", "constrained")
+    return mesh.replace(
+        **{
+            f.name: jax.device_put(
+                getattr(mesh, f.name), split if f.name in per_triangle else whole
+            )
+            for f in dataclasses.fields(mesh)
+        }
     )
