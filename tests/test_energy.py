@@ -362,11 +362,18 @@ def test_cvt_fan_derivatives_against_finite_differences():
     # the gradient in every direction, boundary-normal included, is the true gradient of
     # the clipped Voronoi energy: autodiff through the polygon algorithm, which clips
     # V_i to Omega for any site positions (independent code: no fan, no custom JVP)
+    # With the density, the two differ by the quadrature error of degree 8 (autodiff of a
+    # quadrature is not the quadrature of the derivative); with uniform rho both are
+    # closed form and agree to rounding.
     poly = dm.CVTEnergy(rho=BUMP, domain=dm.unit_square(), quad_degree=8, algorithm="polygon")
     g_poly = jax.grad(poly)(mesh.points, mesh)
-    assert rel_err(g, g_poly) <= 1e-9
+    assert rel_err(g, g_poly) <= 1e-6
+    sq = dm.unit_square()
+    g_fan = jax.grad(dm.CVTEnergy(domain=sq, algorithm="fan"))(mesh.points, mesh)
+    g_ref = jax.grad(dm.CVTEnergy(domain=sq, algorithm="polygon"))(mesh.points, mesh)
+    assert rel_err(g_fan, g_ref) <= 1e-10
     boundary = ~interior(mesh)
-    assert np.abs(np.asarray(g)[boundary]).max() > 1e-3  # rows that test the claim
+    assert np.abs(np.asarray(g_ref)[boundary]).max() > 1e-2 * np.abs(np.asarray(g_ref)).max()
     grad = jax.grad(energy)
     hvp = jax.jvp(lambda p: grad(p, mesh), (mesh.points,), (d,))[1]
     fd_g = (grad(mesh.points + h * d, mesh) - grad(mesh.points - h * d, mesh)) / (2 * h)
