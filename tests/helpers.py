@@ -1,12 +1,149 @@
-"""Test helpers: scrambling flips, triangulation enumeration, brute-force predicates."""
+"""Test helpers: scrambling flips, triangulation enumeration, exact predicates.
+
+The predicates here are oracles, independent of the library's floating-point ones: every
+float64 coordinate is a dyadic rational, so it is taken exactly (`fractions.Fraction`,
+or Python integers after scaling every coordinate of a point set by one common power of
+two, which changes neither the sign of a homogeneous determinant nor its ratio to its
+permanent) and the determinants are evaluated without rounding.
+"""
 
 from __future__ import annotations
 
 import itertools
+from fractions import Fraction
 
 import numpy as np
 
 import diffmesh as dm
+
+
+# kernels and reference oracles (diffmesh >= 0.2 keeps them in `diffmesh.internal`)
+internal = getattr(dm, "internal", dm)
+
+# --------------------------------------------------------------------------------------
+# Exact predicates
+# --------------------------------------------------------------------------------------
+
+
+def _fr(p):
+    return Fraction(float(p[0])), Fraction(float(p[1]))
+
+
+def orient2d_exact(a, b, c) -> tuple[Fraction, Fraction]:
+    """Exact `(det, permanent)` of $(a - c) \\times (b - c)$: twice the signed area of
+    $(a, b, c)$, positive when counter-clockwise (the float inputs taken as rationals)."""
+    ax, ay = _fr(a)
+    bx, by = _fr(b)
+    cx, cy = _fr(c)
+    p1 = (ax - cx) * (by - cy)
+    p2 = (ay - cy) * (bx - cx)
+    return p1 - p2, abs(p1) + abs(p2)
+
+
+def incircle_exact(a, b, c, d) -> tuple[Fraction, Fraction]:
+    """Exact `(det, permanent)` of the in-circle determinant
+
+    $\\det\\begin{pmatrix} a-d & |a-d|^2 \\\\ b-d & |b-d|^2 \\\\ c-d & |c-d|^2\\end{pmatrix}$,
+
+    positive exactly when $d$ lies strictly inside the circumcircle of the
+    counter-clockwise triangle $(a, b, c)$ (zero: on it). The permanent is the same
+    expansion with every product replaced by its absolute value."""
+    dx, dy = _fr(d)
+    rows = []
+    for p in (a, b, c):
+        x, y = _fr(p)
+        x, y = x - dx, y - dy
+        rows.append((x, y, x * x + y * y))
+    return _det3(*rows)
+
+
+def _det3(r0, r1, r2):
+    """`(det, permanent)` of a 3x3 matrix given by rows, expanded along the first column
+    pairs exactly as `dm.lifted_orient` writes it (works on Fractions and Python ints)."""
+    (ax, ay, ha), (bx, by, hb), (cx, cy, hc) = r0, r1, r2
+    m1, m2, m3, m4, m5, m6 = by * hc, hb * cy, bx * hc, hb * cx, bx * cy, by * cx
+    det = ax * (m1 - m2) - ay * (m3 - m4) + ha * (m5 - m6)
+    perm = abs(ax) * (abs(m1) + abs(m2)) + abs(ay) * (abs(m3) + abs(m4))
+    perm = perm + abs(ha) * (abs(m5) + abs(m6))
+    return det, perm
+
+
+def exact_ints(values) -> np.ndarray:
+    """The float array `values` as an object array of Python integers, every entry
+    multiplied by the same power of two (exact: floats are dyadic rationals)."""
+    flat = np.asarray(values, dtype=np.float64).ravel()
+    ratios = [float(v).as_integer_ratio() for v in flat]
+    den = max((d for _, d in ratios), default=1)
+    out = np.empty(flat.shape, dtype=object)
+    out[:] = [n * (den // d) for n, d in ratios]
+    return out.reshape(np.shape(values))
+
+
+def _sub(u, v):
+    return u[..., 0] - v[..., 0], u[..., 1] - v[..., 1]
+
+
+def orient2d_exact_vec(a, b, c):
+    """`orient2d_exact` on integer (object) arrays of shape `(..., 2)` from `exact_ints`:
+    `(det, permanent)` object arrays of Python integers."""
+    acx, acy = _sub(a, c)
+    bcx, bcy = _sub(b, c)
+    p1, p2 = acx * bcy, acy * bcx
+    return p1 - p2, abs(p1) + abs(p2)
+
+
+def incircle_exact_vec(a, b, c, d):
+    """`incircle_exact` on integer (object) arrays from `exact_ints` (broadcasting)."""
+    rows = []
+    for p in (a, b, c):
+        x, y = _sub(p, d)
+        rows.append((x, y, x * x + y * y))
+    return _det3(*rows)
+
+
+def exceeds(det, perm, rtol) -> np.ndarray:
+    """Exactly `det > rtol * perm` elementwise (`rtol` a float, taken as a rational)."""
+    num, den = Fraction(float(rtol)).as_integer_ratio()
+    return np.asarray(det * den > perm * num, dtype=bool)
+
+
+def exact_orientations(points, triangles) -> np.ndarray:
+    """Exact sign (-1, 0, 1) of the orientation of every triangle."""
+    P = exact_ints(points)
+    tri = np.asarray(triangles)
+    det, _ = orient2d_exact_vec(P[tri[:, 0]], P[tri[:, 1]], P[tri[:, 2]])
+    return np.sign(det).astype(np.int64)
+
+
+def empty_circle_violations(points, triangles, rtol=1e-9) -> int:
+    """Brute force, in exact arithmetic: the number of (triangle, point) pairs with the
+    point strictly inside the circumcircle by more than `rtol` times the permanent of
+    the in-circle determinant (`rtol=0`: any strict violation; exact ties, i.e.
+    cocircular points, are never violations).
+
+    Every triangle must be exactly counter-clockwise (raises otherwise): the sign of the
+    in-circle determinant means nothing for a degenerate one.
+    """
+    P = exact_ints(points)
+    tri = np.asarray(triangles)
+    a, b, c = P[tri[:, 0]], P[tri[:, 1]], P[tri[:, 2]]
+    orient, _ = orient2d_exact_vec(a, b, c)
+    if not np.all(np.asarray(orient > 0, dtype=bool)):
+        raise ValueError("empty_circle_violations: a triangle is not strictly counter-clockwise")
+    count = 0
+    step = max(1, 60000 // max(1, tri.shape[0]))
+    for s in range(0, P.shape[0], step):
+        d = P[None, s : s + step, :]
+        det, perm = incircle_exact_vec(a[:, None], b[:, None], c[:, None], d)
+        count += int(np.sum(exceeds(det, perm, rtol)))
+    return count
+
+
+def is_delaunay_exact(points, triangles, rtol=0.0) -> bool:
+    """Every triangle exactly counter-clockwise and no exact empty-circle violation."""
+    return bool((exact_orientations(points, triangles) > 0).all()) and (
+        empty_circle_violations(points, triangles, rtol) == 0
+    )
 
 
 def tri_set(triangles) -> frozenset:
@@ -14,17 +151,62 @@ def tri_set(triangles) -> frozenset:
     return frozenset(tuple(sorted(int(v) for v in t)) for t in np.asarray(triangles))
 
 
-def _orient(a, b, c):
-    return (a[0] - c[0]) * (b[1] - c[1]) - (a[1] - c[1]) * (b[0] - c[0])
+def _exact_hull_area2(points) -> int:
+    """Twice the convex hull area in the integer units of `exact_ints(points)` (monotone
+    chain with exact orientation)."""
+    P = sorted({tuple(p) for p in exact_ints(points).tolist()})
+
+    def cross(o, a, b):
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    lower, upper = [], []
+    for p in P:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
+            lower.pop()
+        lower.append(p)
+    for p in reversed(P):
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
+            upper.pop()
+        upper.append(p)
+    hull = lower[:-1] + upper[:-1]
+    return sum(
+        hull[i][0] * hull[(i + 1) % len(hull)][1] - hull[(i + 1) % len(hull)][0] * hull[i][1]
+        for i in range(len(hull))
+    )
 
 
-def _convex_enough(a, b, c, rtol=1e-11):
-    det, perm = dm.orient2d(np.asarray(a), np.asarray(b), np.asarray(c))
-    return det > rtol * perm
+def assert_exact_delaunay(points, triangles, rtol=0.0, hull=True):
+    """Exactly CCW, covering the convex hull (`hull`: the exact areas add up to the
+    exact hull area), and no point strictly inside any circumcircle beyond `rtol` times
+    the permanent (`rtol = 0`: no strict violation at all; exact ties are allowed)."""
+    points = np.asarray(points, dtype=np.float64)
+    assert (exact_orientations(points, triangles) > 0).all()
+    if hull:
+        P = exact_ints(points)
+        tri = np.asarray(triangles)
+        det, _ = orient2d_exact_vec(P[tri[:, 0]], P[tri[:, 1]], P[tri[:, 2]])
+        assert int(np.sum(det)) == _exact_hull_area2(points)  # covers the hull, no overlap
+    assert empty_circle_violations(points, triangles, rtol=rtol) == 0
 
 
-def flippable_edges(points, tris):
-    """Interior edges (b, c) whose quadrilateral is strictly convex, with their triangles."""
+def _int_points(points) -> list[tuple[int, int]]:
+    return [tuple(p) for p in exact_ints(np.asarray(points, dtype=np.float64)).tolist()]
+
+
+_MARGIN = Fraction(1e-11)
+
+
+def _convex_enough(a, b, c, margin=_MARGIN):
+    """Exact: orient(a, b, c) > margin * permanent, on integer coordinates."""
+    p1 = (a[0] - c[0]) * (b[1] - c[1])
+    p2 = (a[1] - c[1]) * (b[0] - c[0])
+    return (p1 - p2) * margin.denominator > margin.numerator * (abs(p1) + abs(p2))
+
+
+def flippable_edges(points, tris, exact_points=None):
+    """Interior edges (b, c) whose quadrilateral is strictly convex, with their triangles
+    (exact orientation tests; `exact_points`: `_int_points(points)`, if already made)."""
+    P = _int_points(points) if exact_points is None else exact_points
     owner = {}
     for ti, (p, q, r) in enumerate(tris):
         for e in ((p, q), (q, r), (r, p)):
@@ -36,16 +218,14 @@ def flippable_edges(points, tris):
             a = next(v for v in tris[t] if v not in (b, c))
             d = next(v for v in tris[s] if v not in (b, c))
             # strictly convex with a margin, so no flip makes a (nearly) degenerate triangle
-            if _convex_enough(points[a], points[b], points[d]) and _convex_enough(
-                points[a], points[d], points[c]
-            ):
+            if _convex_enough(P[a], P[b], P[d]) and _convex_enough(P[a], P[d], P[c]):
                 out.append((t, s, a, b, c, d))
     return out
 
 
 def ccw(points, tri):
     a, b, c = tri
-    return tri if _orient(points[a], points[b], points[c]) > 0 else (a, c, b)
+    return tri if orient2d_exact(points[a], points[b], points[c])[0] > 0 else (a, c, b)
 
 
 def scramble(mesh: dm.Mesh, n_flips: int, seed: int = 0) -> np.ndarray:
@@ -53,8 +233,9 @@ def scramble(mesh: dm.Mesh, n_flips: int, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     pts = np.asarray(mesh.points)
     tris = [tuple(int(v) for v in t) for t in np.asarray(mesh.triangles)]
+    exact = _int_points(pts)
     for _ in range(n_flips):
-        cand = flippable_edges(pts, tris)
+        cand = flippable_edges(pts, tris, exact)
         if not cand:
             break
         t, s, a, b, c, d = cand[rng.integers(len(cand))]
@@ -73,10 +254,11 @@ def all_triangulations(points, start) -> list[np.ndarray]:
     start = [ccw(pts, tuple(int(v) for v in t)) for t in np.asarray(start)]
     seen = {tri_set(start): start}
     frontier = [start]
+    exact = _int_points(pts)
     while frontier:
         nxt = []
         for tris in frontier:
-            for t, s, a, b, c, d in flippable_edges(pts, tris):
+            for t, s, a, b, c, d in flippable_edges(pts, tris, exact):
                 new = list(tris)
                 new[t] = (a, b, d)
                 new[s] = (d, c, a)
@@ -86,28 +268,6 @@ def all_triangulations(points, start) -> list[np.ndarray]:
                     nxt.append(new)
         frontier = nxt
     return [np.asarray(t) for t in seen.values()]
-
-
-def empty_circle_violations(points, triangles, rtol=1e-9) -> int:
-    """Brute force: number of (triangle, point) pairs with the point strictly inside the
-    circumcircle (relative tolerance on the in-circle determinant)."""
-    pts = np.asarray(points, dtype=np.float64)
-    tri = np.asarray(triangles)
-    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
-    count = 0
-    for s in range(0, pts.shape[0], 256):
-        d = pts[None, s : s + 256, :]
-        det, perm = dm.lifted_orient(
-            a[:, None],
-            b[:, None],
-            c[:, None],
-            d,
-            ((a[:, None] - d) ** 2).sum(-1),
-            ((b[:, None] - d) ** 2).sum(-1),
-            ((c[:, None] - d) ** 2).sum(-1),
-        )
-        count += int(np.sum(np.asarray(det) > rtol * np.asarray(perm)))
-    return count
 
 
 def triangles_of(mesh):

@@ -44,7 +44,7 @@ def test_kite_flips_once():
 
 def test_kite_flip_result_is_the_reference_result():
     mesh = dm.Mesh.from_arrays(KITE, KITE_TRIS)
-    tris, n = dm.flip_to_delaunay_reference(mesh)
+    tris, n = dm.internal.flip_to_delaunay_reference(mesh)
     assert n == 1
     assert tri_set(tris) == tri_set(flip(mesh)[0].triangles)
 
@@ -113,7 +113,7 @@ def test_fan_reaches_delaunay_within_bound(n):
     out, flips = flip(mesh)
     assert tri_set(out.triangles) == tri_set(scipy.spatial.Delaunay(pts).simplices)
     assert flips <= n * (n - 1) // 2
-    ref, ref_flips = dm.flip_to_delaunay_reference(mesh)
+    ref, ref_flips = dm.internal.flip_to_delaunay_reference(mesh)
     assert tri_set(ref) == tri_set(out.triangles)
     assert ref_flips <= n * (n - 1) // 2
 
@@ -157,7 +157,7 @@ def test_scrambled_delaunay_is_restored(seed):
     out, flips = flip(bad)
     assert tri_set(out.triangles) == tri_set(dt.triangles)
     assert flips <= 120 * 119 // 2
-    ref, _ = dm.flip_to_delaunay_reference(bad)
+    ref, _ = dm.internal.flip_to_delaunay_reference(bad)
     assert tri_set(ref) == tri_set(dt.triangles)
 
 

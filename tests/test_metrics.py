@@ -128,7 +128,6 @@ def test_interpolation_error_l2_converges_with_degree():
 def test_metrics_are_jittable():
     mesh = dm.delaunay(np.random.default_rng(4).random((30, 2)))
 
-    @jax.jit
     def summary(m):
         return (
             dm.min_angle(m),
@@ -140,7 +139,12 @@ def test_metrics_are_jittable():
             dm.interpolation_error(m, dm.SquaredNorm(), 2),
         )
 
-    out = summary(mesh)
-    assert float(out[0]) == pytest.approx(float(dm.min_angle(mesh)))
+    jitted = jax.jit(summary)(mesh)
+    eager = summary(mesh)
+    assert len(jitted) == len(eager) == 7
+    for k, (j, e) in enumerate(zip(jitted, eager, strict=True)):
+        assert j.shape == e.shape == () and j.dtype == e.dtype, k
+        assert float(j) == pytest.approx(float(e), rel=1e-12, abs=1e-15), k
+    assert int(jitted[3]) == int(eager[3]) == 0  # the inverted count, exactly
     q = dm.mesh_quality(mesh)
     assert q["n_inverted"] == 0 and 0 < q["min_angle_deg"] < 60 < q["max_angle_deg"]
