@@ -50,9 +50,10 @@ RUNS = [
         for e in ("odt", "cvt")
     ),
 ]
-# compile time dominates (~2-6 s per run on 2 cores): the CVT runs of the three methods
-# no other test uses are slow-marked
+# compile time dominates (~3-6 s per ODT run, ~10-20 s per CVT run on 2 busy cores): of
+# the CVT runs only Lloyd's runs by default
 SLOW = {
+    ("cvt", "lbfgs"),  # also run by test_optimize.py's convergence test
     ("cvt", "bfgs"),
     ("cvt", "nonlinear-cg"),
     ("cvt", "gradient-descent"),
@@ -156,9 +157,11 @@ def assert_on_segments(start, points):
 
 SLIDING = [
     pytest.param("odt", "odt-fixed-point", {"fix_boundary": False}, id="odt-fixed-point-free"),
-    pytest.param("odt", "lbfgs", {"fix_boundary": False}, id="odt-lbfgs-free"),
+    pytest.param(
+        "odt", "lbfgs", {"fix_boundary": False}, id="odt-lbfgs-free", marks=pytest.mark.slow
+    ),
     pytest.param("cvt", "cvt-lloyd", {}, id="cvt-lloyd-default"),
-    pytest.param("cvt", "lbfgs", {}, id="cvt-lbfgs-default"),
+    pytest.param("cvt", "lbfgs", {}, id="cvt-lbfgs-default", marks=pytest.mark.slow),
 ]
 
 
@@ -179,7 +182,12 @@ def test_sliding_vertices_move_along_their_segments(energy, method, options):
 
 @pytest.mark.parametrize(
     "energy, method",
-    [("cvt", "cvt-lloyd"), ("cvt", "lbfgs"), ("odt", "odt-fixed-point"), ("odt", "lbfgs")],
+    [
+        ("cvt", "cvt-lloyd"),  # the one CI run of CVT with its boundary fixed
+        pytest.param("cvt", "lbfgs", marks=pytest.mark.slow),
+        ("odt", "odt-fixed-point"),  # fix_boundary=True is ODT's default: the same run
+        ("odt", "lbfgs"),
+    ],
 )
 def test_fixed_boundary_is_bit_identical(energy, method):
     sol = solve(energy, method, fix_boundary=True)
