@@ -12,6 +12,7 @@ import numpy.typing as npt
 import scipy.spatial
 
 from ._functions import QuadraticForm, SquaredNorm, as_convex_function
+from ._geometry import cross2
 from ._mesh import Mesh
 from ._validate import as_points, check_not_collinear, find_duplicates
 
@@ -41,7 +42,7 @@ def lower_hull_triangles(points: np.ndarray, heights: np.ndarray) -> np.ndarray:
     p = points[tri]
     e1 = p[:, 1] - p[:, 0]
     e2 = p[:, 2] - p[:, 0]
-    cross = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    cross = cross2(e1, e2)
     scale = np.max(np.ptp(points, axis=0)) ** 2
     keep = np.abs(cross) > 1e-14 * scale
     tri = tri[keep]

@@ -8,6 +8,7 @@ import equinox as eqx
 import numpy as np
 import numpy.typing as npt
 
+from ._geometry import cross2
 from ._validate import as_points
 
 
@@ -140,7 +141,7 @@ class Polygon(eqx.Module):
             return False
         v = self.vertices
         e = np.roll(v, -1, axis=0) - v
-        cross = e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
+        cross = cross2(e, np.roll(e, -1, axis=0))
         return bool((cross >= -1e-12 * self.diameter**2).all())
 
     def contains(self, points: npt.ArrayLike, margin: float = 0.0) -> np.ndarray:

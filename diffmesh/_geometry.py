@@ -17,6 +17,12 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 
+def cross2(u, v):
+    """The 2-D cross product $u \\times v = u_x v_y - u_y v_x$ of `(..., 2)` arrays (JAX or
+    NumPy)."""
+    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+
 def orient2d(a, b, c):
     """Twice the signed area of the triangle $(a, b, c)$; positive when counter-clockwise.
 
@@ -107,7 +113,7 @@ def circumcenters(points, triangles) -> Float[Array, "n_triangles 2"]:
     e2 = p2 - p0
     l1 = jnp.sum(e1 * e1, axis=-1)
     l2 = jnp.sum(e2 * e2, axis=-1)
-    cross = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    cross = cross2(e1, e2)
     ux = (e2[:, 1] * l1 - e1[:, 1] * l2) / (2.0 * cross)
     uy = (e1[:, 0] * l2 - e2[:, 0] * l1) / (2.0 * cross)
     return p0 + jnp.stack([ux, uy], axis=-1)

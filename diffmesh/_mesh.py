@@ -27,6 +27,7 @@ import numpy as np
 import numpy.typing as npt
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from ._geometry import cross2
 from ._validate import as_points
 
 
@@ -321,7 +322,7 @@ def _orient_ccw(pts: np.ndarray, tri: np.ndarray) -> np.ndarray:
     p0, p1, p2 = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
     e1 = p1 - p0
     e2 = p2 - p0
-    cross = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    cross = cross2(e1, e2)
     longest = np.max(np.stack([(e1**2).sum(1), (e2**2).sum(1), ((p2 - p1) ** 2).sum(1)]), axis=0)
     degenerate = np.abs(cross) <= 1e-13 * longest
     if degenerate.any():
@@ -379,7 +380,7 @@ def _corner_angles(pts, tri):
     for k in range(3):  # the three corners of a triangle, not a loop over triangles
         u = p[:, _NEXT[k]] - p[:, k]
         v = p[:, _PREV[k]] - p[:, k]
-        cross = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+        cross = cross2(u, v)
         ang[:, k] = np.arctan2(np.abs(cross), (u * v).sum(1))
     return ang
 
@@ -412,7 +413,7 @@ def _tag_from_geometry(pts, nxt, prv, tol):
     e_in = pts[bv] - pts[prv[bv]]
     e_out = pts[nxt[bv]] - pts[bv]
     norm = np.linalg.norm(e_in, axis=1) * np.linalg.norm(e_out, axis=1)
-    sin = (e_in[:, 0] * e_out[:, 1] - e_in[:, 1] * e_out[:, 0]) / norm
+    sin = cross2(e_in, e_out) / norm
     cos = (e_in * e_out).sum(1) / norm
     straight = (np.abs(sin) <= tol) & (cos > 0)
     is_corner = np.zeros(n, dtype=bool)
@@ -473,7 +474,7 @@ def _tag_from_domain(pts, tri, on_boundary, domain):
     p = pts[tri]
     e1 = p[:, 1] - p[:, 0]
     e2 = p[:, 2] - p[:, 0]
-    area = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum()
+    area = 0.5 * cross2(e1, e2).sum()
     if abs(area - domain.area) > 1e-8 * domain.area:
         raise ValueError(
             f"the mesh covers area {area:.12g} but `domain` has area {domain.area:.12g}: the "
@@ -530,7 +531,7 @@ def check_mesh(mesh: Mesh, reference: Mesh | None = None) -> list[str]:
     p = pts[tri]
     e1 = p[:, 1] - p[:, 0]
     e2 = p[:, 2] - p[:, 0]
-    cross = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    cross = cross2(e1, e2)
     if (cross <= 0).any():
         problems.append(f"{int((cross <= 0).sum())} triangles are not strictly CCW")
     srt = np.sort(tri, axis=1)

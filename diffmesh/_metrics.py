@@ -11,7 +11,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._functions import QuadraticForm, SquaredNorm
-from ._geometry import circumcenters, orient2d, signed_areas, triangle_corners
+from ._geometry import circumcenters, cross2, orient2d, signed_areas, triangle_corners
 from ._mesh import Mesh
 from ._quadrature import quadrature_points
 
@@ -44,7 +44,7 @@ def corner_angles(p: Float[Array, "n_triangles 3 2"]) -> Float[Array, "n_triangl
     """Interior angles (radians) of triangles given by their corner coordinates."""
     u = jnp.roll(p, -1, axis=1) - p
     v = jnp.roll(p, 1, axis=1) - p
-    cross = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+    cross = cross2(u, v)
     return jnp.arctan2(jnp.abs(cross), jnp.sum(u * v, axis=-1))
 
 
@@ -182,9 +182,9 @@ def _barycentric_of(mesh, x):
     d1 = (p1 - p0)[:, None, :]
     d2 = (p2 - p0)[:, None, :]
     r = x - p0[:, None, :]
-    det = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
-    l1 = (r[..., 0] * d2[..., 1] - r[..., 1] * d2[..., 0]) / det
-    l2 = (d1[..., 0] * r[..., 1] - d1[..., 1] * r[..., 0]) / det
+    det = cross2(d1, d2)
+    l1 = cross2(r, d2) / det
+    l2 = cross2(d1, r) / det
     return jnp.stack([1 - l1 - l2, l1, l2], axis=-1)
 
 

@@ -24,7 +24,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._fast import compact_indices, corner_xy, scatter_columns
-from ._geometry import circumcenters
+from ._geometry import circumcenters, cross2
 from ._mesh import _NEXT, _PREV, Mesh
 from ._quadrature import triangle_quadrature
 
@@ -195,7 +195,7 @@ def cell_moments(cells: VoronoiCells, sites: Float[Array, "n_points 2"], rho, qu
     p0 = sites[:, None, :]
     e1 = poly - p0
     e2 = nxt - p0
-    area = 0.5 * (e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0])  # (N, S)
+    area = 0.5 * cross2(e1, e2)  # (N, S)
     # quadrature points x = p0 + l1 e1 + l2 e2
     x = (
         p0[:, :, None, :]
