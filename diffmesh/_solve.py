@@ -174,11 +174,12 @@ class Optimizer(eqx.Module):
             ),
         ).astype(jnp.int32)
         done = ~finite | converged | stalled | (k1 >= self.max_steps)
-        # keep the last finite mesh (and the method's carry with it)
-        keep = lambda new, prev: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, prev)
+        # keep the last finite mesh. The method's carry is not reverted: a non-finite
+        # energy ends the loop, so it is never used again, and a select over it (the
+        # L-BFGS history is 2 x memory x N x 2) costs a full copy per iteration.
         return LoopState(
-            mesh=keep(mesh, c.mesh),
-            method_state=keep(s.state, c.method_state),
+            mesh=jax.tree.map(lambda a, b: jnp.where(finite, a, b), mesh, c.mesh),
+            method_state=s.state,
             k=k1,
             done=done,
             result=result,
