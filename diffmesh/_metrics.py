@@ -14,6 +14,7 @@ from ._functions import QuadraticForm, SquaredNorm
 from ._geometry import circumcenters, cross2, orient2d, signed_areas, triangle_corners
 from ._mesh import Mesh
 from ._quadrature import quadrature_points
+from ._validate import _quad_degree
 
 
 def triangle_areas(mesh: Mesh) -> Float[Array, " n_triangles"]:
@@ -138,25 +139,28 @@ def weighted_edge_sum(mesh: Mesh) -> Float[Array, ""]:
     return jnp.sum(jnp.abs(triangle_areas(mesh)) * jnp.sum(ell * ell, axis=-1))
 
 
-def interpolation_error(mesh: Mesh, f, p: float | int = 1, *, degree: int = 6) -> Float[Array, ""]:
+def interpolation_error(
+    mesh: Mesh, f, p: float | int = 1, *, quad_degree: int = 6, degree=None
+) -> Float[Array, ""]:
     """$Q(\\mathcal{T}, f, p) = \\|f - f_{I,\\mathcal{T}}\\|_{L^p}$ for $p = 1, 2, \\infty$.
 
     ``002_37b963742fc69a97.txt`` Definition 2.2. The $L^1$ and $L^2$ norms use
-    `triangle_quadrature(degree)` (exact for polynomial $f$ when `degree` is at least the
+    `triangle_quadrature(quad_degree)` (exact for polynomial $f$ when `quad_degree` is at least the
     degree of $|f - f_I|^p$ and $f_I - f$ keeps one sign, as for convex $f$). The
     $L^\\infty$ norm is exact for $\\|x\\|^2$ and $x^T H x$: there $f_I - f$ on $\\tau$ is the
     power function, whose maximum over $\\tau$ is the squared min-containment radius
     (``001_29beb783ef663dcb.txt`` Lemmas 2–3; in the metric of $H$ for $x^T H x$). For
     other $f$ it is the maximum over the quadrature points and the barycentric lattice of
-    order `degree`.
+    order `quad_degree`.
 
     **Arguments:**
 
     - `mesh`: a `Mesh`.
     - `f`: a function of points `(..., 2) -> (...)` (e.g. a `SquaredNorm()`).
     - `p`: `1`, `2` or `jnp.inf`.
-    - `degree`: quadrature degree / lattice order.
+    - `quad_degree`: quadrature degree / lattice order (`degree` is its deprecated alias).
     """
+    quad_degree = _quad_degree(None if degree is not None else quad_degree, degree, 6)
     if p not in (1, 2, float("inf")):
         raise ValueError(f"`p` must be 1, 2 or inf, got {p!r}.")
     if p == float("inf"):
@@ -166,8 +170,8 @@ def interpolation_error(mesh: Mesh, f, p: float | int = 1, *, degree: int = 6) -
             # y = L^T x with H = L L^T turns x^T H x into |y|^2.
             L = jnp.linalg.cholesky(f.H)
             return max_min_containment_radius(mesh.with_points(mesh.points @ L)) ** 2
-        return _sup_error_sampled(mesh, f, degree)
-    x, wa = quadrature_points(mesh.points, mesh.triangles, degree)
+        return _sup_error_sampled(mesh, f, quad_degree)
+    x, wa = quadrature_points(mesh.points, mesh.triangles, quad_degree)
     bary = _barycentric_of(mesh, x)
     fv = f(mesh.points)
     f_i = jnp.einsum("tqk,tk->tq", bary, fv[mesh.triangles])

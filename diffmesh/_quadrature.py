@@ -10,6 +10,7 @@ import scipy.special
 from jaxtyping import Array, Float
 
 from ._geometry import signed_areas
+from ._validate import _quad_degree
 
 
 @functools.lru_cache(maxsize=64)
@@ -58,11 +59,13 @@ def quadrature_points(points, triangles, degree: int):
     return x, area[:, None] * w[None, :]
 
 
-def integrate(mesh, fn, degree: int = 4) -> Float[Array, ""]:
-    """$\\sum_\\tau \\int_\\tau g\\,dx$ by `triangle_quadrature(degree)` on every triangle.
+def integrate(mesh, fn, quad_degree: int = 4, *, degree=None) -> Float[Array, ""]:
+    """$\\sum_\\tau \\int_\\tau g\\,dx$ by `triangle_quadrature(quad_degree)` on every
+    triangle.
 
     **Arguments:** `mesh`: a `Mesh`; `fn`: a function of points `(..., 2) -> (...)`;
-    `degree`: exactness degree.
+    `quad_degree`: exactness degree (`degree` is its deprecated alias).
     """
-    x, wa = quadrature_points(mesh.points, mesh.triangles, degree)
+    quad_degree = _quad_degree(None if degree is not None else quad_degree, degree, 4)
+    x, wa = quadrature_points(mesh.points, mesh.triangles, quad_degree)
     return jnp.sum(wa * fn(x))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 
@@ -52,3 +54,24 @@ def find_duplicates(points: np.ndarray, tol: float = 0.0) -> np.ndarray:
     key = points if tol == 0.0 else np.round(points / tol)
     _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
     return first[inverse.reshape(-1)]
+
+
+def _deprecated(old: str, new: str) -> None:
+    warnings.warn(
+        f"{old} is deprecated; use {new} (the old name goes in the next release).",
+        DeprecationWarning,
+        stacklevel=3,
+    )
+
+
+def _quad_degree(quad_degree, degree, default: int) -> int:
+    """The quadrature degree from `quad_degree` or the deprecated `degree` keyword."""
+    if degree is not None:
+        _deprecated("the `degree` keyword", "`quad_degree`")
+        if quad_degree is not None:
+            raise ValueError("pass `quad_degree` only (`degree` is its deprecated alias).")
+        quad_degree = degree
+    quad_degree = default if quad_degree is None else quad_degree
+    if not isinstance(quad_degree, int) or isinstance(quad_degree, bool) or quad_degree < 1:
+        raise ValueError(f"`quad_degree` must be a positive integer, got {quad_degree!r}.")
+    return quad_degree

@@ -21,6 +21,7 @@ with install_import_hook("diffmesh", "conftest.typechecker"):
 
 
 import gc  # noqa: E402
+import os  # noqa: E402
 
 import pytest  # noqa: E402
 
@@ -35,3 +36,26 @@ def _free_compiled_programs():
     yield
     jax.clear_caches()
     gc.collect()
+
+
+_MAPS = "/proc/self/maps"
+_MAP_BUDGET = 30_000  # Linux's default vm.max_map_count is 65,530
+
+
+@pytest.fixture(autouse=True)
+def _free_compiled_programs_when_maps_run_high():
+    """Also drop them after any test that leaves the process with many memory maps.
+
+    Every compiled program maps its own code pages; a module that compiles many
+    programs (tests/test_energy.py: about 26,000 maps by its end) could exhaust the
+    kernel's per-process map limit, and XLA then aborts the whole process in the middle
+    of a compilation (seen in CI). Counting the maps costs about a millisecond.
+    """
+    yield
+    if not os.path.exists(_MAPS):
+        return
+    with open(_MAPS, "rb") as f:
+        n = sum(1 for _ in f)
+    if n > _MAP_BUDGET:
+        jax.clear_caches()
+        gc.collect()

@@ -434,7 +434,7 @@ def test_cvt_masses_and_monte_carlo():
     dens = dm.CVTEnergy(rho=BUMP, domain=domain, quad_degree=12)
     _, mass_r, _, e_r = dens.terms(mesh.points, mesh)
     fine = dm.initial_mesh(domain, 3000, kind="jittered", seed=0)
-    total = float(dm.integrate(fine, BUMP, degree=14))
+    total = float(dm.integrate(fine, BUMP, quad_degree=14))
     assert float(jnp.sum(mass_r)) == pytest.approx(total, rel=1e-9)
     # Monte Carlo with nearest-site sampling, within 3 standard errors
     rng = np.random.default_rng(1)

@@ -132,6 +132,12 @@ def test_deprecated_names_warn_and_still_work(mesh):
     assert float(old) == float(dm.odt_energy(mesh.points, mesh))
     with pytest.warns(DeprecationWarning, match="quad_degree"):
         dm.optimize(mesh, "odt", max_steps=1, degree=4)
+    with pytest.warns(DeprecationWarning, match="quad_degree"):
+        q_old = dm.interpolation_error(mesh, dm.SquaredNorm(), 2, degree=4)
+    assert float(q_old) == float(dm.interpolation_error(mesh, dm.SquaredNorm(), 2, quad_degree=4))
+    with pytest.warns(DeprecationWarning, match="quad_degree"):
+        i_old = dm.integrate(mesh, lambda x: x[..., 0] ** 2, degree=3)
+    assert float(i_old) == float(dm.integrate(mesh, lambda x: x[..., 0] ** 2, 3))
     with pytest.raises(AttributeError):
         dm.no_such_name  # noqa: B018
 

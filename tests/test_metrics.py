@@ -106,19 +106,21 @@ def test_interpolation_error_closed_form_for_paraboloid():
 def test_interpolation_error_sup_norm_exact_vs_sampled():
     mesh = dm.delaunay(np.random.default_rng(2).random((40, 2)))
     exact = float(dm.interpolation_error(mesh, dm.SquaredNorm(), np.inf))
-    sampled = float(dm.interpolation_error(mesh, lambda x: jnp.sum(x * x, -1), np.inf, degree=40))
+    sampled = float(
+        dm.interpolation_error(mesh, lambda x: jnp.sum(x * x, -1), np.inf, quad_degree=40)
+    )
     assert sampled <= exact * (1 + 1e-12)
     assert sampled == pytest.approx(exact, rel=2e-3)
     H = dm.QuadraticForm([[2.0, 0.5], [0.5, 1.0]])
     exact_h = float(dm.interpolation_error(mesh, H, np.inf))
-    sampled_h = float(dm.interpolation_error(mesh, lambda x: H(x), np.inf, degree=40))
+    sampled_h = float(dm.interpolation_error(mesh, lambda x: H(x), np.inf, quad_degree=40))
     assert sampled_h <= exact_h * (1 + 1e-12) and sampled_h == pytest.approx(exact_h, rel=2e-3)
 
 
 def test_interpolation_error_l2_converges_with_degree():
     mesh = dm.delaunay(np.random.default_rng(3).uniform(-5, 5, (50, 2)))
     f = dm.ExpSquaredNorm()
-    vals = [float(dm.interpolation_error(mesh, f, 2, degree=d)) for d in (2, 6, 12, 20)]
+    vals = [float(dm.interpolation_error(mesh, f, 2, quad_degree=d)) for d in (2, 6, 12, 20)]
     errs = [abs(v - vals[-1]) for v in vals[:-1]]
     assert errs[0] > errs[1] > errs[2]
     with pytest.raises(ValueError, match="`p`"):

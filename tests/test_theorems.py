@@ -67,8 +67,8 @@ def test_delaunay_optimality_theorems(n, seed):
     def measures(m):
         return {
             "min_angle": -dm.min_angle(m),  # maximised by the DT: minimise its negative
-            "Q1": dm.interpolation_error(m, u, 1, degree=2),
-            "Q2": dm.interpolation_error(m, u, 2, degree=4),
+            "Q1": dm.interpolation_error(m, u, 1, quad_degree=2),
+            "Q2": dm.interpolation_error(m, u, 2, quad_degree=4),
             "Qinf": dm.interpolation_error(m, u, jnp.inf),
             "max_min_containment": dm.max_min_containment_radius(m),
             "weighted_edges": dm.weighted_edge_sum(m),
@@ -100,13 +100,13 @@ def test_function_dependent_delaunay_is_optimal(n, seed):
     q1, q2 = jax.jit(
         jax.vmap(
             lambda m: (
-                dm.interpolation_error(m, f, 1, degree=16),
-                dm.interpolation_error(m, f, 2, degree=16),
+                dm.interpolation_error(m, f, 1, quad_degree=16),
+                dm.interpolation_error(m, f, 2, quad_degree=16),
             )
         )
     )(batch)
-    r1 = float(dm.interpolation_error(dtf, f, 1, degree=16))
-    r2 = float(dm.interpolation_error(dtf, f, 2, degree=16))
+    r1 = float(dm.interpolation_error(dtf, f, 1, quad_degree=16))
+    r2 = float(dm.interpolation_error(dtf, f, 2, quad_degree=16))
     assert r1 <= float(jnp.min(q1)) * (1 + 1e-9)
     assert r2 <= float(jnp.min(q2)) * (1 + 1e-9)
     x = _samples_in_hull(pts, dtf, 400, seed)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import abc
 import copy
-import warnings
 from typing import ClassVar
 
 import equinox as eqx
@@ -29,6 +28,7 @@ from .._geometry import signed_areas
 from .._mesh import Mesh, VertexKind
 from .._metrics import count_inverted
 from .._quadrature import quadrature_points
+from .._validate import _deprecated, _quad_degree
 from .._voronoi import VoronoiCells, default_clip_capacity, halfplanes
 from ._cvt import cvt_fan_energy, cvt_fan_terms, cvt_gradient, cvt_terms
 from ._odt import _uses_closed_form, odt_energy_of_triangles, odt_update
@@ -139,27 +139,6 @@ def autodiff_value_grad_update(energy: AbstractEnergy, mesh: Mesh, *, with_updat
     reference for its fused overrides (`optimize(..., fast=False)`)."""
     e, g = jax.value_and_grad(energy)(mesh.points, mesh)
     return e, g, energy.update(mesh) if with_update else None
-
-
-def _deprecated(old: str, new: str) -> None:
-    warnings.warn(
-        f"{old} is deprecated; use {new} (the old name goes in the next release).",
-        DeprecationWarning,
-        stacklevel=3,
-    )
-
-
-def _quad_degree(quad_degree, degree, default: int) -> int:
-    """The quadrature degree from `quad_degree` or the deprecated `degree` keyword."""
-    if degree is not None:
-        _deprecated("the `degree` keyword", "`quad_degree`")
-        if quad_degree is not None:
-            raise ValueError("pass `quad_degree` only (`degree` is its deprecated alias).")
-        quad_degree = degree
-    quad_degree = default if quad_degree is None else quad_degree
-    if not isinstance(quad_degree, int) or isinstance(quad_degree, bool) or quad_degree < 1:
-        raise ValueError(f"`quad_degree` must be a positive integer, got {quad_degree!r}.")
-    return quad_degree
 
 
 class ODTEnergy(AbstractEnergy):
