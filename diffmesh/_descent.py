@@ -1,8 +1,11 @@
 """Descent directions of the fixed-point methods (ODT update, Lloyd).
 
 A direction is a displacement of every vertex, already constrained to the boundary rule
-(`Problem.constrain`). The fixed-point step tries them in order: the energy's closed-form
-update first, the diagonally preconditioned gradient when that is rejected.
+(`Problem.constrain`). The fixed-point step tries them in order: first
+$d = \\Phi(P) - P$, the step to the energy's closed-form map $\\Phi$
+(``000_6d9cd82716772d5f.txt``: the ODT update $p_i^*$, Lloyd's $p_i \\leftarrow c_i$),
+which `Problem.evaluate` computes in the same pass as the energy and the loop carries;
+then, when that is rejected, the diagonally preconditioned gradient below.
 """
 
 from __future__ import annotations
@@ -11,15 +14,6 @@ import jax.numpy as jnp
 
 from ._boundary import constrain_displacement
 from ._geometry import signed_areas
-
-
-def fixed_point_direction(carried_direction):
-    """$d = \\Phi(P) - P$, the step to the energy's closed-form map $\\Phi$
-    (``000_6d9cd82716772d5f.txt``: the ODT update $p_i^*$, Lloyd's $p_i \\leftarrow c_i$).
-
-    It is computed in the same evaluation as the energy at the end of the previous
-    iteration (`Problem.evaluate`), so here it is only read from the carry."""
-    return carried_direction
 
 
 def diagonal_newton_direction(mesh, gradient):

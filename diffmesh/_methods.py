@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from ._descent import diagonal_newton_direction, fixed_point_direction
+from ._descent import diagonal_newton_direction
 from ._problem import Problem
 from ._search import FeasibleBacktracking
 
@@ -83,7 +83,7 @@ class FixedPoint(AbstractMethod):
             tries, _ = c
             d = jax.lax.cond(
                 tries == 0,
-                lambda: fixed_point_direction(direction),
+                lambda: direction,  # the step to `update`, from the carry
                 lambda: diagonal_newton_direction(mesh, gradient),
             )
             return tries + 1, self.search.search(problem, mesh, d, energy, k, keep)

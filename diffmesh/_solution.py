@@ -69,8 +69,12 @@ class Solution(eqx.Module):
 
     @property
     def result_name(self) -> str:
-        return Result(int(np.asarray(self.result))).name.lower()
+        return self._code.name.lower()
 
     @property
     def message(self) -> str:
-        return Result(int(np.asarray(self.result))).message
+        return self._code.message
+
+    @property
+    def _code(self) -> Result:
+        return Result(int(np.asarray(self.result)))

@@ -7,10 +7,7 @@ is `diffmesh`). Each name is documented where it is defined.
 from ._boundary import local_spacing as local_spacing
 from ._delaunay import lower_hull_triangles as lower_hull_triangles
 from ._density import check_density as check_density
-from ._descent import (
-    diagonal_newton_direction as diagonal_newton_direction,
-    fixed_point_direction as fixed_point_direction,
-)
+from ._descent import diagonal_newton_direction as diagonal_newton_direction
 from ._energy._base import (
     CVT_ALGORITHMS as CVT_ALGORITHMS,
     autodiff_value_grad_update as autodiff_value_grad_update,
