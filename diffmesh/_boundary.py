@@ -43,7 +43,11 @@ def project_points(mesh: Mesh, y, p0, *, fix_boundary: bool = False):
     """
     kind = mesh.vertex_kind
     a, t = tangents(mesh)
-    on_line = a + jnp.sum((y - a) * t, axis=-1, keepdims=True) * t
+    # remove the normal component (rather than rebuild a + s t): a point already on
+    # the line stays bit-identical, so an unmoved sliding vertex does not drift by an
+    # ulp per iteration (which in float32 looked like progress to the loop)
+    n = jnp.stack([-t[..., 1], t[..., 0]], axis=-1)
+    on_line = y - jnp.sum((y - a) * n, axis=-1, keepdims=True) * n
     interior = (kind == VertexKind.INTERIOR)[:, None]
     sliding = (kind == VertexKind.SLIDING)[:, None] & (not fix_boundary)
     return jnp.where(interior, y, jnp.where(sliding, on_line, p0))

@@ -1,7 +1,8 @@
 """The `diffmesh` command: `run`, `sweep`, `figures`, `config`.
 
 Exit codes: 0 success, 1 a failed run (the reason is printed), 2 a bad config or bad
-command line.
+command line, 130 an interrupt (SIGINT or SIGTERM: the run stops at the next chunk
+boundary and writes what it reached; a sweep also writes the summary of its runs so far).
 """
 
 from __future__ import annotations
@@ -9,8 +10,12 @@ from __future__ import annotations
 import argparse
 import csv
 import io as _io
+import math
 import re
+import signal
 import sys
+import threading
+import time
 from pathlib import Path
 
 from ._config import ConfigError, expand_sweep, load_config
@@ -29,12 +34,64 @@ def _split_args(items):
     return path, overrides
 
 
+class _Interrupts:
+    """SIGINT and SIGTERM handlers for the duration of a run or a sweep.
+
+    The first signal only records itself (`requested`, the signal's name); the chunk loop
+    asks `stop()` between chunks and ends the run there. A second signal raises
+    `KeyboardInterrupt` at once (`main` exits 130): the files already written stay whole
+    (every write is a temporary file and a rename). The previous handlers come back on
+    exit. Outside the main thread (where Python cannot set handlers) this does nothing.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.requested: str | None = None
+        self._previous = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, previous in self._previous.items():
+            signal.signal(sig, signal.SIG_DFL if previous is None else previous)
+        self._previous.clear()
+
+    def _handle(self, signum, frame):
+        name = signal.Signals(signum).name
+        if self.requested is not None:
+            raise KeyboardInterrupt(
+                f"{name} after {self.requested}: stopped at once (the files already written "
+                "are whole)"
+            )
+        self.requested = name
+
+    def stop(self) -> bool:
+        return self.requested is not None
+
+
+_PLAIN_EVERY_S = 5.0
+"""Without a terminal, at most one progress line per this many seconds (and the last)."""
+
+
 class _Progress:
-    """A rich progress bar over iterations, or nothing when quiet."""
+    """Progress of one run on stderr: a rich bar on a terminal, plain lines (at most one
+    per `_PLAIN_EVERY_S`, and one at the end) otherwise, or nothing when disabled. Both
+    show a `compiling…` phase until the first chunk returns."""
 
     def __init__(self, total: int, label: str, enabled: bool):
+        self.label = label
+        self.enabled = enabled
+        self.tty = enabled and sys.stderr.isatty()
         self.bar = None
-        if enabled:
+        self.t0 = time.monotonic()
+        self.last_line = -math.inf
+        if self.tty:
+            from rich.console import Console
             from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
             self.bar = Progress(
@@ -42,10 +99,12 @@ class _Progress:
                 BarColumn(),
                 TextColumn("{task.completed}/{task.total} it"),
                 TextColumn("E = {task.fields[energy]}"),
+                TextColumn("min angle {task.fields[angle]}"),
                 TimeElapsedColumn(),
+                console=Console(stderr=True),
                 transient=True,
             )
-            self.task = self.bar.add_task(label, total=total, energy="…")
+            self.task = self.bar.add_task(label, total=total, energy="…", angle="…")
 
     def __enter__(self):
         if self.bar is not None:
@@ -56,9 +115,37 @@ class _Progress:
         if self.bar is not None:
             self.bar.__exit__(*exc)
 
-    def __call__(self, k: int, energy: float):
+    def _line(self, text: str):
+        print(f"{self.label}: {text}", file=sys.stderr, flush=True)
+        self.last_line = time.monotonic()
+
+    def __call__(self, event):
+        if not self.enabled:
+            return
+        if event.phase == "compiling":
+            self.t0 = time.monotonic()
+            if self.bar is not None:
+                self.bar.update(self.task, description=f"{self.label}: compiling…")
+            else:
+                self._line("compiling…")
+            return
         if self.bar is not None:
-            self.bar.update(self.task, completed=k, energy=f"{energy:.6g}")
+            self.bar.update(
+                self.task,
+                description=self.label,
+                completed=event.iteration,
+                energy=f"{event.energy:.6g}",
+                angle=f"{event.min_angle_deg:.2f}°",
+            )
+            return
+        final = event.phase != "running"
+        if final or time.monotonic() - self.last_line >= _PLAIN_EVERY_S:
+            self._line(
+                f"iteration {event.iteration}/{event.max_steps}"
+                + (f" ({event.phase})" if final else "")
+                + f", E {event.energy:.6g}, min angle {event.min_angle_deg:.2f}°, "
+                f"{time.monotonic() - self.t0:.1f} s"
+            )
 
 
 def _say(cfg, *msg):
@@ -66,14 +153,27 @@ def _say(cfg, *msg):
         print(*msg)
 
 
-def _one_run(cfg, output_dir=None):
+def _one_run(cfg, output_dir=None, *, stop=None, label=None):
     from ._run import run_experiment, run_failed
 
-    show = cfg.output.progress and not cfg.output.quiet and sys.stderr.isatty()
-    label = f"{cfg.solver.energy} {cfg.solver.method or 'default'}"
+    show = cfg.output.progress and not cfg.output.quiet
+    label = label or f"{cfg.solver.energy} {cfg.solver.method or 'default'}"
     with _Progress(int(cfg.solver.max_steps), label, show) as bar:
-        metrics, out = run_experiment(cfg, output_dir, progress=bar)
+        metrics, out = run_experiment(cfg, output_dir, progress=bar, stop=stop)
     return metrics, out, run_failed(metrics)
+
+
+def _interrupted(metrics: dict) -> bool:
+    from ._run import INTERRUPTED
+
+    return metrics.get("result") == INTERRUPTED
+
+
+def _where(metrics: dict, interrupts: _Interrupts) -> str:
+    return (
+        f"interrupted by {interrupts.requested or 'a signal'} at iteration "
+        f"{metrics['iterations']} of {metrics['max_steps']}"
+    )
 
 
 def _summary(metrics: dict) -> str:
@@ -92,9 +192,13 @@ def cmd_run(args) -> int:
         return _sweep(path, overrides, args.quiet)
     extra = ["output.quiet=true"] if args.quiet else []
     cfg = load_config(path, overrides + extra)
-    metrics, out, failed = _one_run(cfg)
+    with _Interrupts() as interrupts:
+        metrics, out, failed = _one_run(cfg, stop=interrupts.stop)
     _say(cfg, _summary(metrics))
     _say(cfg, f"results written to {out}")
+    if _interrupted(metrics):
+        print(f"{_where(metrics, interrupts)}; partial results in {out}", file=sys.stderr)
+        return 130
     if failed:
         print(f"run failed: {failed}", file=sys.stderr)
         return 1
@@ -104,6 +208,11 @@ def cmd_run(args) -> int:
 def _slug(overrides) -> str:
     s = ",".join(overrides) or "default"
     return re.sub(r"[^A-Za-z0-9._=,+-]", "_", s)[:120]
+
+
+def _one_line(text: str, limit: int = 300) -> str:
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 def _sweep(path, overrides, quiet) -> int:
@@ -117,24 +226,45 @@ def _sweep(path, overrides, quiet) -> int:
     base = load_config(path, [o for o in overrides if "," not in o.split("=", 1)[1]] + extra)
     root = Path(base.output_dir) if base.output_dir else default_output_dir(base.name + "-sweep")
     keys = [o.split("=", 1)[0] for o in overrides]
-    rows, status = [], 0
-    for i, (combo, cfg) in enumerate(zip(combos, cfgs, strict=True)):
-        out = root / f"{i:03d}-{_slug(combo)}"
-        try:
-            metrics, out, failed = _one_run(cfg, out)
-            _say(cfg, f"[{i + 1}/{len(combos)}] {' '.join(combo)}: {_summary(metrics)}")
-        except Exception as e:  # one broken combination must not lose the others
-            metrics, failed = {"result": f"error: {type(e).__name__}: {e}"}, str(e)
-        if failed:
-            print(f"run {out} failed: {failed}", file=sys.stderr)
-            status = 1
-        values = dict(kv.split("=", 1) for kv in combo)
-        rows.append({"run": out.name, **{k: values.get(k, "") for k in keys}, **metrics})
-        buf = _io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=["run", *keys, *METRIC_KEYS], extrasaction="ignore")
-        w.writeheader()
-        w.writerows(rows)
-        write_text_atomic(root / "summary.csv", buf.getvalue())
+    fields = ["run", "status", *keys, *METRIC_KEYS]
+    rows, status, stopped = [], 0, None
+    with _Interrupts() as interrupts:
+        for i, (combo, cfg) in enumerate(zip(combos, cfgs, strict=True)):
+            if interrupts.stop():  # between two jobs: start no other
+                stopped = f"interrupted by {interrupts.requested} before run {i + 1}"
+                break
+            out = root / f"{i:03d}-{_slug(combo)}"
+            job = f"[{i + 1}/{len(combos)}]"
+            try:
+                metrics, out, failed = _one_run(
+                    cfg, out, stop=interrupts.stop, label=f"{job} {' '.join(combo)}"
+                )
+                _say(cfg, f"{job} {' '.join(combo)}: {_summary(metrics)}")
+            except Exception as e:  # one broken combination must not lose the others
+                failed = f"{type(e).__name__}: {e}"
+                metrics = {"result": f"error: {failed}"}
+            if _interrupted(metrics):
+                row_status = "interrupted"
+                stopped = f"{_where(metrics, interrupts)} in run {i + 1} of {len(combos)} ({out})"
+            elif failed:
+                row_status = f"failed: {_one_line(failed)}"
+                print(f"run {out} failed: {_one_line(failed)}", file=sys.stderr)
+                status = 1
+            else:
+                row_status = "ok"
+            values = dict(kv.split("=", 1) for kv in combo)
+            row = {"run": out.name, "status": row_status, **{k: values.get(k, "") for k in keys}}
+            rows.append({**row, **metrics})
+            buf = _io.StringIO()
+            w = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(rows)
+            write_text_atomic(root / "summary.csv", buf.getvalue())
+            if stopped:
+                break
+    if stopped:
+        print(f"{stopped}; summary of {len(rows)} runs in {root / 'summary.csv'}", file=sys.stderr)
+        return 130
     if not quiet:
         print(f"{len(combos)} runs; summary written to {root / 'summary.csv'}")
     return status
@@ -207,6 +337,9 @@ def main(argv=None) -> int:
     except ValueError as e:  # the library's input checks, before any work
         print(f"invalid experiment: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as e:  # a signal outside a run, or a second one inside
+        print(f"interrupted: {e}" if str(e) else "interrupted", file=sys.stderr)
+        return 130
     except Exception as e:
         print(f"run failed: {type(e).__name__}: {e}", file=sys.stderr)
         return 1

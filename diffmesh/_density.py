@@ -17,6 +17,8 @@ import numpy as np
 import numpy.typing as npt
 from jaxtyping import Array, ArrayLike, Float
 
+from ._validate import check_point_callable
+
 
 class AbstractDensity(eqx.Module):
     """A density $\\rho: \\Omega \\to [0, \\infty)$, evaluated point-wise."""
@@ -133,8 +135,9 @@ class DensityFunction(AbstractDensity):
         return jax.vmap(self.fn)(x.reshape(-1, 2)).reshape(x.shape[:-1])
 
 
-def as_density(rho) -> AbstractDensity:
-    """Normalise a `rho` argument: `None` (uniform 1), a number, a density, or a callable."""
+def as_density(rho, name: str = "rho") -> AbstractDensity:
+    """Normalise a `rho` argument: `None` (uniform 1), a number, a density, or a callable
+    (traced once on an abstract point, so a NumPy callable gets a clear error here)."""
     if rho is None:
         return Uniform(1.0)
     if isinstance(rho, AbstractDensity):
@@ -142,9 +145,10 @@ def as_density(rho) -> AbstractDensity:
     if isinstance(rho, int | float):
         return Uniform(float(rho))
     if callable(rho):
+        check_point_callable(rho, name)
         return DensityFunction(rho)
     raise ValueError(
-        f"`rho` must be None, a number, an AbstractDensity or a callable, got {type(rho).__name__}."
+        f"`{name}` must be None, a number, an AbstractDensity or a callable, got {type(rho).__name__}."
     )
 
 

@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from ._dtype import for_predicates
+
 
 def corner_xy(points, triangles):
     """`(xs, ys)`: for each corner k, the `(n_triangles,)` x and y coordinates."""
@@ -121,7 +123,9 @@ def loop_metrics(
 
     **Returns:** `(min_angle_deg, n_inverted, max_relative_displacement)`.
     """
-    xs, ys = corner_xy(points, triangles)
+    # float64 for float32 points, as `count_inverted` (`_dtype.py`)
+    xs, ys = corner_xy(for_predicates(points), triangles)
+    displacement = for_predicates(displacement)
     ex = [xs[(k + 1) % 3] - xs[k] for k in range(3)]
     ey = [ys[(k + 1) % 3] - ys[k] for k in range(3)]
     sq = [ex[k] * ex[k] + ey[k] * ey[k] for k in range(3)]

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Int
 
+from ._dtype import cast_floating, for_predicates, predicate_dtype
 from ._fast import compact_indices, corner_xy
 from ._functions import AbstractConvexFunction, SquaredNorm, as_convex_function
 from ._geometry import lifted_orient, lifted_orient_rel, orient2d
@@ -91,7 +92,15 @@ def default_capacity(n_triangles: int) -> int:
 
 def _illegal_xy(a, b, c, d, lift: AbstractConvexFunction, rtol):
     """`is_illegal` on points given as `(x, y)` pairs of same-shape arrays (no `(..., 2)`
-    arrays: XLA's CPU loops vectorise over the separate coordinates)."""
+    arrays: XLA's CPU loops vectorise over the separate coordinates).
+
+    Evaluated in float64 for float32 points (`_dtype.py`): a float32 determinant's
+    rounding error is far above `rtol`, and a wrong decision could flip back and forth
+    or invert a triangle."""
+    a, b, c, d = (tuple(for_predicates(x) for x in v) for v in (a, b, c, d))
+    rtol = for_predicates(jnp.asarray(rtol))
+    if not isinstance(lift, SquaredNorm):
+        lift = cast_floating(lift, predicate_dtype())
     adx, ady = a[0] - d[0], a[1] - d[1]
     bdx, bdy = b[0] - d[0], b[1] - d[1]
     cdx, cdy = c[0] - d[0], c[1] - d[1]

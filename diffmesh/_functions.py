@@ -22,6 +22,8 @@ import jax.numpy as jnp
 import numpy.typing as npt
 from jaxtyping import Array, ArrayLike, Float
 
+from ._validate import check_point_callable
+
 
 class AbstractConvexFunction(eqx.Module):
     """A convex function $u: \\mathbb{R}^2 \\to \\mathbb{R}$, evaluated point-wise.
@@ -140,7 +142,7 @@ class ConvexFunction(AbstractConvexFunction):
         return jax.vmap(one)(p, q).reshape(shape[:-1])
 
 
-def as_convex_function(lift) -> AbstractConvexFunction:
+def as_convex_function(lift, name: str = "lift") -> AbstractConvexFunction:
     """Normalise the `lift` argument of public functions: `None`, a matrix `H`, a callable.
 
     **Arguments:** `lift`: `None` (the paraboloid $\\|x\\|^2$), an
@@ -152,12 +154,13 @@ def as_convex_function(lift) -> AbstractConvexFunction:
     if isinstance(lift, AbstractConvexFunction):
         return lift
     if callable(lift):
+        check_point_callable(lift, name)
         return ConvexFunction(lift)
     try:
         arr = jnp.asarray(lift)
     except TypeError as e:
         raise ValueError(
-            "`lift` must be None, an AbstractConvexFunction, a (2, 2) matrix H or a "
+            f"`{name}` must be None, an AbstractConvexFunction, a (2, 2) matrix H or a "
             f"callable; got {type(lift).__name__}."
         ) from e
     return QuadraticForm(arr)

@@ -471,11 +471,12 @@ def _tag_from_domain(pts, tri, on_boundary, domain):
             )
         kind[rows] = np.where(cnt >= 2, VertexKind.CORNER, VertexKind.SLIDING)
         seg_of[rows] = np.where(cnt == 1, np.argmax(on, axis=1), -1)
-    p = pts[tri]
+    p = pts[tri].astype(np.float64)
     e1 = p[:, 1] - p[:, 0]
     e2 = p[:, 2] - p[:, 0]
     area = 0.5 * cross2(e1, e2).sum()
-    if abs(area - domain.area) > 1e-8 * domain.area:
+    # float32 coordinates of the boundary are off the domain by their rounding
+    if abs(area - domain.area) > max(1e-8, 64 * np.finfo(pts.dtype).eps) * domain.area:
         raise ValueError(
             f"the mesh covers area {area:.12g} but `domain` has area {domain.area:.12g}: the "
             "mesh does not match the domain."

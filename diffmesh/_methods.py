@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import optimistix as optx
 
 from ._descent import diagonal_newton_direction
+from ._dtype import for_predicates
 from ._problem import Problem
 from ._search import FeasibleBacktracking
 
@@ -138,6 +139,10 @@ class Minimiser(AbstractMethod):
     records each reset). Only the array part of the solver state travels in the carry;
     its static part is rebuilt by tracing `init` and must not change between steps, as in
     optimistix's own loop.
+
+    The iterate and the solver state are float64 even for float32 points (optimistix's
+    L-BFGS keeps its inner products in the default float dtype, float64 under x64);
+    the energies and gradients it sees are evaluated at the float32 points.
     """
 
     solver: optx.AbstractMinimiser
@@ -153,7 +158,8 @@ class Minimiser(AbstractMethod):
         return eqx.filter(self._full_init(problem, y, mesh), eqx.is_array)
 
     def init(self, problem, mesh, evaluation):
-        return mesh.points, self._array_init(problem, mesh.points, mesh)
+        y = for_predicates(mesh.points)
+        return y, self._array_init(problem, y, mesh)
 
     def step(self, problem, mesh, state, energy, k):
         y, arrays = state
@@ -162,7 +168,7 @@ class Minimiser(AbstractMethod):
         full = eqx.combine(arrays, static)
         y, full, _ = self.solver.step(problem.objective, y, mesh, {}, full, frozenset())
         arrays = eqx.filter(full, eqx.is_array)
-        mesh = mesh.with_points(problem.project(mesh, y, old))
+        mesh = mesh.with_points(problem.project(mesh, y.astype(old.dtype), old))
         mesh, n_flips = problem.flip_if_due(mesh, k)
         reset = jnp.asarray(False)
         if self.memory == "reset":

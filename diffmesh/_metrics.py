@@ -10,6 +10,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from ._dtype import for_predicates
 from ._functions import QuadraticForm, SquaredNorm
 from ._geometry import circumcenters, cross2, orient2d, signed_areas, triangle_corners
 from ._mesh import Mesh
@@ -75,7 +76,8 @@ def count_inverted(mesh: Mesh, *, rtol: float = 1e-12) -> Int[Array, ""]:
     A triangle counts when its orientation determinant is at most `rtol` times its
     permanent, a scale-free threshold.
     """
-    p0, p1, p2 = triangle_corners(mesh.points, mesh.triangles)
+    # in float64 for float32 points (`_dtype.py`): the decision is about the stored mesh
+    p0, p1, p2 = triangle_corners(for_predicates(mesh.points), mesh.triangles)
     det, perm = orient2d(p0, p1, p2)
     return jnp.sum(det <= rtol * perm, dtype=jnp.int32)
 

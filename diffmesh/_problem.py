@@ -45,6 +45,10 @@ class Problem(eqx.Module):
             )
         else:
             e, g, u = autodiff_value_grad_update(self.energy, mesh, with_update=with_update)
+        # a user density or u may compute in float64 for float32 points: the loop's
+        # carry keeps the points' dtype
+        dtype = mesh.points.dtype
+        e, g = e.astype(dtype), g.astype(dtype)
         g = self.constrain(mesh, g)
         if not with_update:
             return e, g, None
@@ -67,7 +71,8 @@ class Problem(eqx.Module):
         lifted points is unique as a function): quasi-Newton curvature pairs and the
         Armijo reference stay valid from step to step.
         """
-        p = self.project(mesh, y, mesh.points)
+        # the solver's iterate may be kept in float64 for float32 points (`Minimiser`)
+        p = self.project(mesh, y.astype(mesh.points.dtype), mesh.points)
         bad = count_inverted(mesh.with_points(p)) > 0
         if self.flip != "never":
             trial = mesh.with_points(jax.lax.stop_gradient(p))
@@ -77,7 +82,7 @@ class Problem(eqx.Module):
         # (CVT: 2 m_i; ODT: 2 sum |tau| / 3), so that the solver's identity start (and
         # every restart after a flip) takes a Lloyd-sized step instead of a gradient-sized
         # one, which is 1 / (2 m_i) ~ N times smaller
-        e = self.energy(p, mesh) / self.scale
+        e = (self.energy(p, mesh) / self.scale).astype(y.dtype)
         return jnp.where(bad | ~jnp.isfinite(e), jnp.inf, e), None
 
     def flip_all(self, mesh: Mesh):

@@ -30,7 +30,9 @@ def _rule(degree: int) -> tuple[np.ndarray, np.ndarray]:
     return bary, w / w.sum()
 
 
-def triangle_quadrature(degree: int) -> tuple[Float[Array, "n_q 3"], Float[Array, " n_q"]]:
+def triangle_quadrature(
+    degree: int, dtype=None
+) -> tuple[Float[Array, "n_q 3"], Float[Array, " n_q"]]:
     """A quadrature rule on the reference triangle, exact for polynomials of `degree`.
 
     $\\int_\\tau g\\,dx \\approx |\\tau| \\sum_q w_q\\, g(\\textstyle\\sum_k \\lambda_{qk} p_k)$: the
@@ -38,7 +40,8 @@ def triangle_quadrature(degree: int) -> tuple[Float[Array, "n_q 3"], Float[Array
     Gauss–Legendre rule, $n = \\lceil (\\text{degree}+1)/2 \\rceil$, so $n^2$ points, all
     inside the triangle, all weights positive.
 
-    **Arguments:** `degree`: polynomial degree to integrate exactly, `>= 0`.
+    **Arguments:** `degree`: polynomial degree to integrate exactly, `>= 0`; `dtype`: of
+    the returned arrays (default float64; pass the points' dtype).
 
     **Returns:** `(barycentric, weights)` of shapes `(n_q, 3)` and `(n_q,)`, weights
     summing to one.
@@ -46,14 +49,15 @@ def triangle_quadrature(degree: int) -> tuple[Float[Array, "n_q 3"], Float[Array
     if not isinstance(degree, int | np.integer) or degree < 0:
         raise ValueError(f"`degree` must be a non-negative integer, got {degree!r}.")
     bary, w = _rule(int(degree))
-    return jnp.asarray(bary), jnp.asarray(w)
+    return jnp.asarray(bary, dtype=dtype), jnp.asarray(w, dtype=dtype)
 
 
 def quadrature_points(points, triangles, degree: int):
     """Physical quadrature points `(n_triangles, n_q, 2)` and weights times area
     `(n_triangles, n_q)` (signed areas, so an inverted triangle integrates negatively)."""
-    bary, w = triangle_quadrature(degree)
-    p = jnp.asarray(points)[jnp.asarray(triangles)]  # (T, 3, 2)
+    points = jnp.asarray(points)
+    bary, w = triangle_quadrature(degree, points.dtype)
+    p = points[jnp.asarray(triangles)]  # (T, 3, 2)
     x = jnp.einsum("qk,tkd->tqd", bary, p)
     area = signed_areas(points, triangles)
     return x, area[:, None] * w[None, :]

@@ -3,20 +3,23 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import datetime
 import io as _io
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
 
+import jax
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from ._config import build_convex, build_density, build_domain, solver_options
 from ._initial import initial_mesh
 from ._metrics import mesh_quality
-from ._solution import HISTORY_KEYS, Result
-from ._solve import default_method, optimize
+from ._solution import HISTORY_KEYS, Result, Solution
+from ._solve import default_method, drive, make_optimizer
 from .io import write_mesh, write_text_atomic
 
 
@@ -63,7 +66,88 @@ def history_csv(history: dict) -> str:
     return buf.getvalue()
 
 
-def run_experiment(cfg: DictConfig, output_dir: str | os.PathLike | None = None, *, progress=None):
+INTERRUPTED = "interrupted"
+"""`metrics["result"]` of a run that `stop` ended at a chunk boundary."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ProgressEvent:
+    """What `run_experiment` (and this module's `optimize`) tell a `progress` callback.
+
+    **Fields:** `phase`: `"compiling"` (once, before the first compiled call, where JAX
+    traces and XLA compiles the loop), `"running"` (after each chunk but the last), then
+    `"finished"` or `"interrupted"` (after the last chunk); `iteration` (iterations done)
+    and `max_steps`; `energy` and `min_angle_deg` of the mesh after `iteration` (NaN
+    while compiling).
+    """
+
+    phase: str
+    iteration: int
+    max_steps: int
+    energy: float = float("nan")
+    min_angle_deg: float = float("nan")
+
+
+def optimize(
+    mesh,
+    energy="odt",
+    method: str | None = None,
+    *,
+    rho=None,
+    u=None,
+    domain=None,
+    chunk: int | None = None,
+    progress: Callable[[ProgressEvent], None] | None = None,
+    stop: Callable[[], bool] | None = None,
+    options=None,
+) -> tuple[Solution, bool]:
+    """`diffmesh.optimize` with the CLI's progress events and a `stop()` asked between
+    chunks (`_solve.drive`: the same loop, compiled programs, reordering and timings).
+
+    **Returns:** `(solution, interrupted)`; an interrupted solution's `result` is the
+    loop's provisional code (`MAX_STEPS_REACHED`).
+    """
+    opt = make_optimizer(mesh, energy, method, rho=rho, u=u, domain=domain, options=options)
+    max_steps = opt.max_steps
+
+    def tell(phase, carry):
+        # a traced index: one compiled gather for every chunk (a Python int would be a
+        # static slice, compiled anew for each iteration count)
+        angle = jax.lax.dynamic_index_in_dim(
+            carry.history["min_angle_deg"], carry.k, keepdims=False
+        )
+        progress(ProgressEvent(phase, int(carry.k), max_steps, float(carry.energy), float(angle)))
+
+    if progress is None:
+        return drive(opt, mesh, chunk=chunk, stop=stop)
+    sol, interrupted = drive(
+        opt,
+        mesh,
+        chunk=chunk,
+        stop=stop,
+        on_compile=lambda: progress(ProgressEvent("compiling", 0, max_steps)),
+        on_chunk=lambda c: None if bool(c.done) else tell("running", c),
+    )
+    h = sol.history
+    progress(
+        ProgressEvent(
+            INTERRUPTED if interrupted else "finished",
+            sol.n_steps,
+            max_steps,
+            float(h["energy"][-1]),
+            float(h["min_angle_deg"][-1]),
+        )
+    )
+    return sol, interrupted
+
+
+def run_experiment(
+    cfg: DictConfig,
+    output_dir: str | os.PathLike | None = None,
+    *,
+    progress: Callable[[ProgressEvent], None] | None = None,
+    stop: Callable[[], bool] | None = None,
+):
     """Run the config and write its results into `output_dir`.
 
     Writes `config.yaml` (resolved), `initial.vtu`, `mesh.vtu`, `history.csv`,
@@ -72,7 +156,10 @@ def run_experiment(cfg: DictConfig, output_dir: str | os.PathLike | None = None,
 
     **Arguments:** `cfg`: a validated config (`load_config`); `output_dir`: the folder
     (default `cfg.output_dir`, else a timestamped folder under `outputs/`); `progress`:
-    optional callback `(n_steps, energy)`.
+    optional callback taking a `ProgressEvent` (compilation, then every chunk); `stop`:
+    optional callable asked after every chunk. When it returns true the run ends at that
+    chunk boundary and writes what it reached: `mesh.vtu` (the last valid mesh),
+    `history.csv` and `metrics.json` with `"result": "interrupted"` (no figures).
 
     **Returns:** `(metrics dict, output folder)`.
     """
@@ -83,7 +170,7 @@ def run_experiment(cfg: DictConfig, output_dir: str | os.PathLike | None = None,
     mesh = initial_mesh(domain, int(cfg.mesh.n), kind=cfg.mesh.kind, seed=int(cfg.mesh.seed))
     write_mesh(out / "initial.vtu", mesh)
     s = cfg.solver
-    sol = optimize(
+    sol, interrupted = optimize(
         mesh,
         s.energy,
         s.method,
@@ -92,6 +179,7 @@ def run_experiment(cfg: DictConfig, output_dir: str | os.PathLike | None = None,
         domain=domain,
         chunk=int(s.chunk),
         progress=progress,
+        stop=stop,
         options=solver_options(cfg),
     )
     h = sol.history
@@ -102,7 +190,7 @@ def run_experiment(cfg: DictConfig, output_dir: str | os.PathLike | None = None,
         "n_vertices": int(sol.mesh.n_points),
         "n_triangles": int(sol.mesh.n_triangles),
         "iterations": int(sol.n_steps),
-        "result": sol.result_name,
+        "result": INTERRUPTED if interrupted else sol.result_name,
         "initial_energy": float(h["energy"][0]),
         "final_energy": float(h["energy"][-1]),
         "grad_norm": float(h["grad_norm"][-1]),
@@ -113,10 +201,11 @@ def run_experiment(cfg: DictConfig, output_dir: str | os.PathLike | None = None,
         "compile_time_s": float(sol.compile_time_s),
         "domain": cfg.domain.name,
         "seed": int(cfg.mesh.seed),
+        "max_steps": int(s.max_steps),
     }
     write_mesh(out / "mesh.vtu", sol.mesh)
     write_text_atomic(out / "history.csv", history_csv(h))
-    if cfg.output.figures:
+    if cfg.output.figures and not interrupted:  # an interrupted run stops quickly
         from ._plot import plot_mesh
 
         label = f"{s.energy.upper()} {metrics['method']}"
@@ -131,7 +220,7 @@ def run_experiment(cfg: DictConfig, output_dir: str | os.PathLike | None = None,
             out / "mesh.png",
             title=f"{label} after {sol.n_steps} iterations: min angle {quality['min_angle_deg']:.1f}°",
         )
-    # last: a folder with metrics.json is a finished run
+    # last: a folder with metrics.json is a run that ended (finished or interrupted)
     write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     return metrics, out
 

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from ._boundary import feasible_steps, max_feasible_step
+from ._dtype import rounding_floor
 
 
 class StepResult(eqx.Module):
@@ -63,7 +64,9 @@ class FeasibleBacktracking(eqx.Module):
 
         d, amax = jax.lax.cond(jnp.any(blocking), wait, lambda _: (d, jnp.min(roots)), None)
         alpha = jnp.minimum(1.0, self.safety * amax)
-        slack = 1e-14 * jnp.abs(e0)  # rounding: equal energies are not an increase
+        # rounding: equal energies are not an increase (1e-14 in float64; 32 ulps in
+        # float32, whose sums of 1e5 terms round at that level)
+        slack = max(1e-14, rounding_floor(e0.dtype, 32.0)) * jnp.abs(e0)
 
         def attempt(a):
             m = mesh.with_points(problem.project(mesh, p + a * d, p))

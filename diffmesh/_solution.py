@@ -58,6 +58,7 @@ class Solution(eqx.Module):
     `compile_time_s` (`None` from `Optimizer.solve`, which runs inside the caller's
     `jit`). From `optimize` the history holds NumPy arrays of length `n_steps + 1`; from
     `Optimizer.solve` JAX arrays of length `max_steps + 1`, zero after `n_steps`.
+    `levels` (from `generate_mesh` only): one dict per level.
     """
 
     mesh: Mesh
@@ -66,6 +67,7 @@ class Solution(eqx.Module):
     history: dict
     wall_time_s: float | None = None
     compile_time_s: float | None = None
+    levels: tuple | None = None
 
     @property
     def result_name(self) -> str:

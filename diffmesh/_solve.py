@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._domain import Polygon
+from ._dtype import rounding_floor
 from ._energy._base import AbstractEnergy, CVTEnergy, ODTEnergy
 from ._fast import loop_metrics
 from ._flip import DEFAULT_RTOL, default_capacity
@@ -133,13 +134,16 @@ class Optimizer(eqx.Module):
         old = c.mesh.points
         s = self.method.step(self.problem, c.mesh, c.method_state, c.energy, c.k)
         mesh, e, n_flips, alpha = s.mesh, s.energy, s.n_flips, s.alpha
-        moved = jnp.max(jnp.abs(mesh.points - old)) > 0
         gn = jnp.max(jnp.abs(s.gradient))
         disp = jnp.linalg.norm(mesh.points - old, axis=-1)
         ang, n_inv, max_disp = loop_metrics(mesh.points, mesh.triangles, disp)
+        # moves at the rounding level are not progress (float32 projections)
+        moved = max_disp > rounding_floor(mesh.points.dtype, 16.0)
         finite = jnp.isfinite(e)
-        rel = jnp.abs(c.energy - e) / jnp.maximum(jnp.abs(e), 1e-300)
-        converged = moved & ((rel <= self.rtol) | (max_disp <= self.xtol)) | (gn <= self.gtol)
+        rel = jnp.abs(c.energy - e) / jnp.maximum(jnp.abs(e), jnp.finfo(e.dtype).tiny)
+        # a relative change below a few ulps is rounding (float32: 4.8e-7 > rtol's 1e-10)
+        rtol = jnp.maximum(self.rtol, rounding_floor(e.dtype))
+        converged = moved & ((rel <= rtol) | (max_disp <= self.xtol)) | (gn <= self.gtol)
         stuck = jnp.where(moved | (n_flips > 0), 0, c.stuck + 1)
         # a step cut below 1e-6 by the validity limit makes no real progress
         tiny = (alpha < 1e-6) & (n_flips == 0)
@@ -332,6 +336,7 @@ def optimize(
     domain: Polygon | None = None,
     chunk: int | None = None,
     progress: Callable[[int, float], None] | None = None,
+    stop: Callable[[], bool] | None = None,
     reorder: bool | None = None,
     options: SolverOptions | None = None,
     **kwargs,
@@ -351,6 +356,8 @@ def optimize(
     - `domain`: the `Polygon`; the mesh's boundary must lie on it.
     - `chunk`: iterations per compiled call (progress granularity; default all).
     - `progress`: optional callback `progress(n_steps, energy)` after each chunk.
+    - `stop`: optional callable asked before each chunk after the first; when it returns
+      true the run ends there (the CLI's Ctrl-C), with the last valid mesh.
     - `reorder`: renumber the vertices along a Hilbert curve for the run
       (`spatial_order`; memory-local gathers and scatters, faster per iteration at large
       N) and number them back in the returned mesh. Default (`None`): on for energies
@@ -365,6 +372,35 @@ def optimize(
     opt = make_optimizer(
         mesh, energy, method, rho=rho, u=u, domain=domain, options=options, **kwargs
     )
+    return drive(
+        opt,
+        mesh,
+        reorder=reorder,
+        chunk=chunk,
+        stop=stop,
+        on_chunk=None if progress is None else lambda c: progress(int(c.k), float(c.energy)),
+    )[0]
+
+
+def drive(
+    opt: Optimizer,
+    mesh: Mesh,
+    *,
+    reorder: bool | None = None,
+    chunk: int | None = None,
+    stop: Callable[[], bool] | None = None,
+    on_compile: Callable[[], None] | None = None,
+    on_chunk: Callable[[LoopState], None] | None = None,
+) -> tuple[Solution, bool]:
+    """Run an `Optimizer` on the host chunk by chunk (the loop of `optimize`).
+
+    `on_compile()` is called before the first compiled call, `on_chunk(carry)` after
+    every chunk, and `stop()` before every chunk but the first: when it returns true the
+    run ends there with the last valid mesh and the history so far.
+
+    **Returns:** `(solution, stopped)`; a stopped solution's `result` is the loop's
+    provisional code (`MAX_STEPS_REACHED`).
+    """
     if reorder is None:
         reorder = opt.energy.order_invariant
     order = None
@@ -373,25 +409,30 @@ def optimize(
     max_steps = opt.max_steps
     if chunk is None:
         chunk = max_steps
-    if not isinstance(chunk, int) or chunk < 1:
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise ValueError(f"`chunk` must be a positive integer, got {chunk!r}.")
+    if on_compile is not None:
+        on_compile()
     t0 = time.perf_counter()
     carry = jax.block_until_ready(_jit_init(opt, mesh))
     carry = jax.block_until_ready(_jit_run(opt, carry, jnp.int32(min(chunk, max_steps))))
     compile_and_first = time.perf_counter() - t0
     t1 = time.perf_counter()
-    if progress is not None:
-        progress(int(carry.k), float(carry.energy))
+    stopped = False
+    if on_chunk is not None:
+        on_chunk(carry)
     while not bool(carry.done):
-        stop = int(carry.k) + chunk
-        carry = jax.block_until_ready(_jit_run(opt, carry, jnp.int32(stop)))
-        if progress is not None:
-            progress(int(carry.k), float(carry.energy))
+        if stop is not None and stop():
+            stopped = True
+            break
+        carry = jax.block_until_ready(_jit_run(opt, carry, jnp.int32(int(carry.k) + chunk)))
+        if on_chunk is not None:
+            on_chunk(carry)
     wall = compile_and_first + (time.perf_counter() - t1)
     n = int(carry.k)
     hist = {k: np.asarray(v[: n + 1]) for k, v in carry.history.items()}
     final = carry.mesh if order is None else restore_order(carry.mesh, order)
-    return Solution(
+    sol = Solution(
         mesh=final,
         result=int(carry.result),
         n_steps=n,
@@ -399,3 +440,4 @@ def optimize(
         wall_time_s=wall,
         compile_time_s=compile_and_first,
     )
+    return sol, stopped

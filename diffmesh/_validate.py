@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import warnings
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -75,3 +77,33 @@ def _quad_degree(quad_degree, degree, default: int) -> int:
     if not isinstance(quad_degree, int) or isinstance(quad_degree, bool) or quad_degree < 1:
         raise ValueError(f"`quad_degree` must be a positive integer, got {quad_degree!r}.")
     return quad_degree
+
+
+def check_point_callable(fn, name: str) -> None:
+    """Trace a user callable `fn(x) -> scalar` on one abstract point `x: (2,)` (no FLOPs)
+    and turn the usual mistakes into a `ValueError` naming the argument: NumPy inside
+    (it cannot see traced values), Python `if` on the input, a non-scalar result."""
+    x = jax.ShapeDtypeStruct((2,), jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+    try:
+        out = jax.eval_shape(fn, x)
+    except jax.errors.TracerArrayConversionError:
+        raise ValueError(
+            f"`{name}` must be written with jax.numpy (`import jax.numpy as jnp`; jnp.exp, "
+            "jnp.sum, ...), not NumPy: diffmesh traces it to compile and differentiate it, "
+            "and NumPy cannot take a traced array."
+        ) from None
+    except (jax.errors.ConcretizationTypeError, jax.errors.TracerBoolConversionError):
+        raise ValueError(
+            f"`{name}` uses Python control flow (`if`, `while`, `bool`) on its input; use "
+            "jnp.where or jax.lax.cond so that it can be traced."
+        ) from None
+    except Exception as e:
+        raise ValueError(
+            f"`{name}` failed on one point x of shape (2,): {type(e).__name__}: {e}"
+        ) from None
+    shape = getattr(out, "shape", None)
+    if shape != ():
+        raise ValueError(
+            f"`{name}` must return a scalar for one point x of shape (2,), got "
+            f"{'shape ' + str(shape) if shape is not None else type(out).__name__}."
+        )

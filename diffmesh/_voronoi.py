@@ -189,7 +189,7 @@ def cell_moments(cells: VoronoiCells, sites: Float[Array, "n_points 2"], rho, qu
 
     **Returns:** `(mass (N,), first_moment (N, 2), energy (N,))`.
     """
-    bary, w = triangle_quadrature(quad_degree)
+    bary, w = triangle_quadrature(quad_degree, sites.dtype)
     poly = cells.polygons
     nxt = jnp.roll(poly, -1, axis=1)
     p0 = sites[:, None, :]
@@ -239,7 +239,7 @@ def _triangle_moments(a, b, c, rho, quad_degree):
             e1x * e1x + e1y * e1y + e2x * e2x + e2y * e2y + e1x * e2x + e1y * e2y
         )
         return area, (third * (e1x + e2x), third * (e1y + e2y)), second
-    bary, w = triangle_quadrature(quad_degree)
+    bary, w = triangle_quadrature(quad_degree, e1x.dtype)
     lead = (1,) * e1x.ndim
     l1, l2, w = (
         bary[:, 1].reshape(lead + (-1,)),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import tempfile
 from pathlib import Path
@@ -24,16 +25,13 @@ def read_mesh(path: str | os.PathLike, *, domain=None) -> Mesh:
     re-inferred (or tagged against `domain`); vertex tags written by `write_mesh` are
     restored where the format keeps point data.
 
-    **Raises:** `ValueError` for a missing file, a file without triangles, or a non-planar
-    point set.
+    **Raises:** `ValueError` for a missing, unreadable or malformed file (naming the file
+    and meshio's reason), a file without triangles, or a non-planar point set.
     """
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"`path` {str(path)!r} does not exist or is not a file.")
-    try:
-        m = meshio.read(path)
-    except Exception as e:
-        raise ValueError(f"meshio could not read `path` {str(path)!r}: {e}") from e
+    m = _meshio_call("read", path, lambda: meshio.read(path))
     tri = [c.data for c in m.cells if c.type == "triangle"]
     if not tri:
         kinds = sorted({c.type for c in m.cells})
@@ -82,9 +80,32 @@ def write_mesh(path: str | os.PathLike, mesh: Mesh, *, file_format: str | None =
     )
     if path.suffix.lower() == ".msh" and file_format is None:
         file_format = "gmsh22"
+    if file_format is None and path.suffix.lower() not in meshio.extension_to_filetypes:
+        known = ", ".join(sorted(meshio.extension_to_filetypes)[:12])
+        raise ValueError(
+            f"`path` {str(path)!r}: meshio knows no mesh format with the suffix "
+            f"{path.suffix!r} (known suffixes include {known}, ...); pass `file_format`."
+        )
     with atomic_path(path) as tmp:
-        meshio.write(tmp, out, file_format=file_format)
+        _meshio_call("write", path, lambda: meshio.write(tmp, out, file_format=file_format), tmp)
     return path
+
+
+def _meshio_call(what: str, path: Path, call, tmp=None):
+    """Run a meshio read or write with its console output captured; any failure (meshio
+    ends the process with `SystemExit` on some malformed files) becomes a `ValueError`
+    that names `path` (never the temporary file) and meshio's reason."""
+    out = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
+            return call()
+    except (Exception, SystemExit) as e:
+        said = " ".join(out.getvalue().split())
+        reason = f"{type(e).__name__}: {e}" if not isinstance(e, SystemExit) else ""
+        reason = "; ".join(r for r in (said, reason) if r) or type(e).__name__
+        if tmp is not None:
+            reason = reason.replace(str(tmp), str(path))
+        raise ValueError(f"meshio could not {what} `path` {str(path)!r}: {reason}") from None
 
 
 @contextlib.contextmanager

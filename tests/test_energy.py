@@ -321,8 +321,8 @@ LINEAR = dm.DensityFunction(lambda x: 1.0 + x[0] + 2.0 * x[1])  # rho |x - p|^2 
 
 
 @pytest.mark.parametrize(
-    "n", SIZES[:-1] + [pytest.param(SIZES[-1], marks=pytest.mark.slow)]
-)  # 1e4 runs the polygon reference for minutes: -m slow
+    "n", [pytest.param(n, marks=pytest.mark.slow) if n != 100 else n for n in SIZES]
+)  # CI: n = 100 (CI time); 10, 1000 and 1e4 (the polygon reference for minutes): -m slow
 @pytest.mark.parametrize("rho", [None, LINEAR], ids=["uniform", "linear"])
 @pytest.mark.parametrize("mode", ["clipped", "interior"])
 def test_cvt_fan_equals_polygon(n, rho, mode):
@@ -348,6 +348,7 @@ def _tangent_direction(mesh, seed):
     return dm.constrain_displacement(mesh, jnp.asarray(d))
 
 
+@pytest.mark.slow  # 110 s on 2 cores; CI keeps test_cvt_check_grads (FD, orders 1 and 2)
 def test_cvt_fan_derivatives_against_finite_differences():
     """Value, gradient and Hessian-vector product of the fan energy along motions that
     keep boundary vertices on the boundary (corners fixed), by central differences."""

@@ -226,7 +226,46 @@ def test_failed_write_leaves_previous_file(tmp_path, monkeypatch):
         raise RuntimeError("disk full")
 
     monkeypatch.setattr(meshio, "write", boom)
-    with pytest.raises(RuntimeError):
+    with pytest.raises(
+        ValueError, match=r"could not write `path` '.*m\.vtu': RuntimeError: disk full"
+    ):
         dm.write_mesh(path, mesh)
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.vtu"]
+
+
+def _truncated_vtu(path):
+    good = dm.write_mesh(
+        path.with_name("good.vtu"), dm.delaunay(np.random.default_rng(1).random((9, 2)))
+    )
+    data = good.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    good.unlink()
+    return path
+
+
+@pytest.mark.parametrize(
+    "name,make",
+    [
+        ("junk.vtu", lambda p: p.write_text("junk\n")),
+        ("half.vtu", _truncated_vtu),
+        ("junk.msh", lambda p: p.write_text("junk\n")),
+        ("empty.obj", lambda p: p.write_bytes(b"")),
+    ],
+)
+def test_malformed_files_raise_value_error_naming_the_file(tmp_path, name, make):
+    # meshio ends the process (SystemExit) on some of these; read_mesh must not
+    path = tmp_path / name
+    make(path)
+    with pytest.raises(ValueError, match=name.replace(".", r"\.")):
+        dm.read_mesh(path)
+
+
+def test_unknown_suffix_is_refused_before_writing(tmp_path):
+    mesh = dm.delaunay(np.random.default_rng(0).random((12, 2)))
+    with pytest.raises(ValueError, match=r"out\.xyz.*suffix '\.xyz'") as info:
+        dm.write_mesh(tmp_path / "out.xyz", mesh)
+    assert ".out." not in str(info.value)  # the message names the file, not a temporary
+    with pytest.raises(ValueError, match=r"could not write `path` '.*out\.stl'.*nosuch"):
+        dm.write_mesh(tmp_path / "out.stl", mesh, file_format="nosuch")
+    assert list(tmp_path.iterdir()) == []

@@ -13,6 +13,9 @@ from pathlib import Path
 import pytest
 
 
+pytestmark = pytest.mark.xdist_group("shard")  # one worker runs the 4-device subprocess
+
+
 @pytest.fixture(scope="module")
 def report():
     script = Path(__file__).parent / "scripts" / "shard_check.py"

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import abc
 import copy
+import functools
 from typing import ClassVar
 
 import equinox as eqx
@@ -17,6 +18,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._density import AbstractDensity, Uniform, as_density, check_density
+from .._dtype import cast_floating, for_predicates, rounding_floor
 from .._fast import odt_closed_form_fused
 from .._functions import (
     AbstractConvexFunction,
@@ -32,6 +34,25 @@ from .._validate import _deprecated, _quad_degree
 from .._voronoi import VoronoiCells, default_clip_capacity, halfplanes
 from ._cvt import cvt_fan_energy, cvt_fan_terms, cvt_gradient, cvt_terms
 from ._odt import _uses_closed_form, odt_energy_of_triangles, odt_update
+
+
+def in_input_dtype(method):
+    """An energy's evaluation entry point: compiled (`eqx.filter_jit`; inside a caller's
+    `jit` it is inlined), with the energy's floating-point parameters (density, $u$,
+    domain) cast to the dtype of its first argument, points or a `Mesh`, so float32
+    points give float32 energies and gradients (`_dtype.py`).
+
+    Compiled because evaluated eagerly a CVT energy dispatches thousands of small
+    operations: `jax.grad` of the fan energy at N = 1000 took 9.4 s per call eagerly,
+    every call; compiled, only the first call pays (about as much), later calls take
+    milliseconds."""
+
+    @functools.wraps(method)
+    def wrapper(self, x, *args, **kwargs):
+        dtype = (x.points if isinstance(x, Mesh) else jnp.asarray(x)).dtype
+        return method(cast_floating(self, dtype), x, *args, **kwargs)
+
+    return eqx.filter_jit(wrapper)
 
 
 class AbstractEnergy(eqx.Module):
@@ -162,7 +183,7 @@ class ODTEnergy(AbstractEnergy):
     order_invariant: ClassVar[bool] = True
 
     def __init__(self, u=None, rho=None, *, quad_degree: int | None = None, degree=None):
-        self.u = as_convex_function(u)
+        self.u = as_convex_function(u, "u")
         self.rho = as_density(rho)
         self.quad_degree = _quad_degree(quad_degree, degree, 6)
 
@@ -171,14 +192,17 @@ class ODTEnergy(AbstractEnergy):
         """$u$ itself: the connectivity is the function-dependent $DT_u$."""
         return self.u
 
+    @in_input_dtype
     def __call__(self, points, mesh):
         return odt_energy_of_triangles(points, mesh.triangles, self.u, self.rho, self.quad_degree)
 
+    @in_input_dtype
     def update(self, mesh):
         rho = None if isinstance(self.rho, Uniform) else self.rho
         at_boundary = jnp.any(mesh.neighbors < 0, axis=1)
         return odt_update(mesh.points, mesh.triangles, self.u, rho, boundary_triangles=at_boundary)
 
+    @in_input_dtype
     def value_grad_update(self, mesh, *, fixed_boundary=False, with_update=True):
         """The fused closed-form kernel (`internal.odt_closed_form_fused`: one pass, one
         scatter) for $u = \\|x\\|^2$ and uniform $\\rho$ when the boundary is fixed (its
@@ -204,6 +228,19 @@ class ODTEnergy(AbstractEnergy):
             i = int(np.argmax(bad))
             raise ValueError(
                 f"`u` is not convex at {x[i].tolist()} (Hessian eigenvalue {eig[i].min():.3g} < 0)."
+            )
+        # strictly convex where it matters: a u that is flat in some direction over most
+        # of the mesh (a linear u; u = x^2 alone) gives an interpolation error that
+        # ignores that direction, and its minimisers flatten triangles (measured: min
+        # angle 0.05 degrees for a linear u). A singular Hessian at isolated points
+        # (x^4 + y^4 at 0) is fine.
+        flat = eig.min(axis=1) <= 1e-10 * scale
+        if flat.mean() > 0.5:
+            i = int(np.argmax(flat))
+            raise ValueError(
+                f"`u` is not strictly convex: its Hessian is singular at {flat.mean():.0%} "
+                f"of the vertices and centroids (e.g. at {x[i].tolist()}, smallest "
+                f"eigenvalue {eig[i].min():.3g}); the ODT energy needs a strictly convex u."
             )
 
 
@@ -306,6 +343,7 @@ class CVTEnergy(AbstractEnergy):
 
     # -- values --------------------------------------------------------------------------
 
+    @in_input_dtype
     def terms(self, points, mesh: Mesh):
         """`(cells, mass, centroid, energy)` per site (see `cvt_terms`; `cells` is `None`
         unless the polygon algorithm is used)."""
@@ -327,6 +365,7 @@ class CVTEnergy(AbstractEnergy):
         )
         return None, mass, centroid, energy
 
+    @in_input_dtype
     def __call__(self, points, mesh):
         points = jnp.asarray(points)
         if self.algorithm != "polygon" and self.edges is not None:
@@ -342,6 +381,7 @@ class CVTEnergy(AbstractEnergy):
         _, _, _, energy = self.terms(points, mesh)
         return jnp.sum(energy)
 
+    @in_input_dtype
     def value_grad_update(self, mesh, *, fixed_boundary=False, with_update=True):
         """One fan (or polygon) evaluation gives the energy, the seed's gradient
         $2 m_i (p_i - c_i)$ and Lloyd's map $c_i$ together, when every site is free
@@ -352,6 +392,7 @@ class CVTEnergy(AbstractEnergy):
         g = cvt_gradient(mesh.points, mass, centroid)
         return jnp.sum(terms), g, centroid if with_update else None
 
+    @in_input_dtype
     def cells(self, mesh: Mesh) -> VoronoiCells:
         """The (clipped) Voronoi cells of the mesh vertices, as polygons (for plotting and
         inspection; always by the polygon algorithm)."""
@@ -388,7 +429,7 @@ class CVTEnergy(AbstractEnergy):
         n_clipped = int(self.clipped_count(mesh))
         cap = self._capacity(mesh)
         if self.algorithm == "auto":
-            if self._covers(covered) and n_clipped <= cap:
+            if self._covers(covered, mesh.points.dtype) and n_clipped <= cap:
                 return
             top = int(np.bincount(np.asarray(mesh.triangles).reshape(-1)).max())
             if top > self.max_degree:
@@ -398,7 +439,7 @@ class CVTEnergy(AbstractEnergy):
                     "mesh does not cover the domain); pass a larger `max_degree`."
                 )
             return
-        if not self._covers(covered):
+        if not self._covers(covered, mesh.points.dtype):
             raise ValueError(
                 f"`mesh` covers an area of {covered:.12g}, not the domain's "
                 f"{self.domain_area:.12g}: CVTEnergy(algorithm='fan') needs the mesh boundary "
@@ -410,6 +451,7 @@ class CVTEnergy(AbstractEnergy):
                 f"more than clip_capacity={cap}; pass a larger `clip_capacity`."
             )
 
+    @in_input_dtype
     def clipped_count(self, mesh: Mesh):
         """Number of triangles whose circumcenter lies outside $\\Omega$ (those the fan
         algorithm clips; compare with `clip_capacity`)."""
@@ -424,15 +466,20 @@ class CVTEnergy(AbstractEnergy):
 
     def _covered_area(self, points, mesh: Mesh):
         # signed areas sum to the area inside the mesh boundary, inverted triangles or not
-        return jnp.sum(signed_areas(jax.lax.stop_gradient(points), mesh.triangles))
+        # in float64 for float32 points: the coverage test is 1e-9 relative
+        pts = for_predicates(jax.lax.stop_gradient(points))
+        return jnp.sum(signed_areas(pts, mesh.triangles))
 
-    def _covers(self, covered):
-        return jnp.abs(covered - self.domain_area) <= 1e-9 * self.domain_area
+    def _covers(self, covered, dtype=jnp.float64):
+        # float32 boundary coordinates are off the domain by their rounding
+        tol = max(1e-9, rounding_floor(dtype, 64.0))
+        return jnp.abs(covered - self.domain_area) <= tol * self.domain_area
 
     def _fan_ok(self, points, mesh, n_clipped):
         """Whether the fan algorithm's moments are exact: at most `clip_capacity` clipped
         triangles, and the mesh covers $\\Omega$."""
-        return (n_clipped <= self._capacity(mesh)) & self._covers(self._covered_area(points, mesh))
+        covered = self._covered_area(points, mesh)
+        return (n_clipped <= self._capacity(mesh)) & self._covers(covered, points.dtype)
 
 
 CVT_ALGORITHMS = ("auto", "fan", "polygon")

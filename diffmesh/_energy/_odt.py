@@ -52,8 +52,9 @@ def odt_energy_quadrature(
     with the Bregman divergence $D_u(\\cdot, p_0)$ at the triangle's first vertex: the
     values stay local (small) and the energy translation invariant to rounding.
     """
-    bary, w = triangle_quadrature(quad_degree)
-    p = jnp.asarray(points)[jnp.asarray(triangles)]  # (T, 3, 2)
+    points = jnp.asarray(points)
+    bary, w = triangle_quadrature(quad_degree, points.dtype)
+    p = points[jnp.asarray(triangles)]  # (T, 3, 2)
     area = signed_areas(points, triangles)
     x = jnp.einsum("qk,tkd->tqd", bary, p)
     p0 = p[:, :1, :]

@@ -1,0 +1,200 @@
+"""Coarse-to-fine mesh generation: optimise a coarse mesh, split every triangle into four,
+optimise again, until the requested vertex count.
+
+Why it works: the 1:4 split of a near-equilateral triangulation is near-equilateral at
+half the spacing, so each level starts close to its optimum and needs few iterations,
+while the coarse level, where random starts need hundreds of iterations, is cheap. This
+is the two-grid / multilevel idea of Hateley, Wei & Chen (J Sci Comput 63, 2015) and Du &
+Emelianenko's multilevel Lloyd, with nested uniform refinement as the prolongation.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ._density import as_density, check_density
+from ._domain import Polygon
+from ._flip import flip_to_delaunay
+from ._initial import initial_mesh
+from ._mesh import Mesh, VertexKind
+from ._solution import Solution
+from ._solve import default_method, optimize
+
+
+__all__ = ["generate_mesh", "split_uniform"]
+
+
+def split_uniform(mesh: Mesh, domain: Polygon | None = None) -> Mesh:
+    """Split every triangle into four at its edge midpoints (red refinement).
+
+    Vertices: the old ones, then one per edge (in the order of the sorted unique edges).
+    Children of $(a, b, c)$: $(a, m_{ab}, m_{ca})$, $(b, m_{bc}, m_{ab})$,
+    $(c, m_{ca}, m_{bc})$ and $(m_{bc}, m_{ca}, m_{ab})$, all counter-clockwise. A boundary
+    edge's midpoint lies on its domain segment, so the boundary stays on $\\partial\\Omega$.
+
+    **Arguments:** `mesh`; `domain`: tag the new mesh against it (default: infer).
+
+    **Returns:** the refined `Mesh` ($N + E$ vertices, $4T$ triangles); not flipped.
+    """
+    p = np.asarray(mesh.points, dtype=np.float64)
+    tri = np.asarray(mesh.triangles, dtype=np.int64)
+    # edge opposite corner k: (k+1, k+2)
+    edges = np.stack([tri[:, [1, 2]], tri[:, [2, 0]], tri[:, [0, 1]]], axis=1)
+    key = np.sort(edges, axis=-1).reshape(-1, 2)
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    mid = p.shape[0] + inv.reshape(-1, 3)
+    points = np.concatenate([p, 0.5 * (p[uniq[:, 0]] + p[uniq[:, 1]])])
+    a, b, c = tri.T
+    ma, mb, mc = mid.T  # midpoints of bc, ca, ab
+    children = np.concatenate(
+        [
+            np.stack([a, mc, mb], axis=1),
+            np.stack([b, ma, mc], axis=1),
+            np.stack([c, mb, ma], axis=1),
+            np.stack([ma, mb, mc], axis=1),
+        ]
+    )
+    fixed = None
+    if domain is None:
+        fixed = np.flatnonzero(np.asarray(mesh.vertex_kind) == VertexKind.FIXED)
+    return Mesh.from_arrays(
+        points.astype(np.asarray(mesh.points).dtype), children, domain=domain, fixed=fixed
+    )
+
+
+def _counts_after(n: int, t: int, b: int, levels: int) -> int:
+    """Vertex count after `levels` uniform splits of a mesh with `n` vertices, `t`
+    triangles and `b` boundary edges: each split adds one vertex per edge,
+    $E = (3T + B)/2$, and gives $4T$ triangles and $2B$ boundary edges."""
+    for _ in range(levels):
+        e = (3 * t + b) // 2
+        n, t, b = n + e, 4 * t, 2 * b
+    return n
+
+
+def _coarse_start(domain, n, levels, seed):
+    """The level-0 start whose `levels` splits give about `n` vertices (a few secant
+    steps on its size; the count after splitting is exact, so only the start's boundary
+    spacing makes it inexact)."""
+    n0 = max(8, round(n / 4**levels))
+    best = None
+    for _ in range(4):
+        m0 = initial_mesh(domain, n0, seed=seed)
+        b0 = len(m0.boundary_edges())
+        final = _counts_after(m0.n_points, m0.n_triangles, b0, levels)
+        if best is None or abs(final - n) < abs(best[1] - n):
+            best = (m0, final)
+        if abs(final - n) <= 0.002 * n:
+            break
+        n0 = max(8, round(n0 * n / final))
+    return best
+
+
+def generate_mesh(
+    domain,
+    n,
+    energy="cvt",
+    *,
+    rho=None,
+    u=None,
+    seed: int = 0,
+    coarse: int = 1500,
+    method: str | None = None,
+    coarse_steps: int = 300,
+    level_steps: int = 30,
+    **options,
+) -> Solution:
+    """A near-optimal mesh of `domain` with about `n` vertices, coarse to fine.
+
+    Optimise a random start of about $n / 4^L$ vertices (at least `coarse`), then $L$
+    times: split every triangle into four (`split_uniform`), flip to Delaunay and optimise
+    again. The final count is within 1% of `n` (exactly predictable from the start, whose
+    size is chosen for it). ``000_6d9cd82716772d5f.txt`` "Centroidal Voronoi
+    tessellation" (Lloyd) and "Optimal Delaunay triangulation" for the energies.
+
+    **Arguments:**
+
+    - `domain`: a `Polygon`; `n`: target vertex count (integer >= 3).
+    - `energy`: `"cvt"` or `"odt"`; `rho`, `u`: as `optimize`.
+    - `seed`: of the random coarse start.
+    - `coarse`: smallest size of the coarse level (fewer levels below it).
+    - `method`: as `optimize` (default: the energy's fixed point).
+    - `coarse_steps`, `level_steps`: most iterations on the coarse level and on each
+      finer level.
+    - `options`: `SolverOptions` fields passed to every level's `optimize`. Unless
+      `fix_boundary` is given, boundary vertices stay where the start put them (evenly
+      spaced at the hexagonal spacing, the 1-D CVT of the boundary trace for uniform
+      $\rho$) and where the splits put them (midpoints: half the spacing). With a
+      density the coarse level lets them slide (the energy's default), so that the
+      boundary spacing follows $\rho$, and the finer levels keep them. Measured at
+      N = 1e4 with uniform $\rho$: a sliding coarse level leaves triangles of 23 degrees
+      between two boundary vertices, which the splits copy (min angle 25.8 degrees);
+      fixed, 37.5 degrees.
+
+    **Returns:** the finest level's `Solution` (its `history` is that level's; its
+    `wall_time_s` and `compile_time_s` cover all levels; `levels` lists each level's
+    `n_points`, `n_steps`, `result` and `wall_time_s`).
+    """
+    if not isinstance(domain, Polygon):
+        raise ValueError(f"`domain` must be a diffmesh.Polygon, got {type(domain).__name__}.")
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 3:
+        raise ValueError(f"`n` must be an integer >= 3, got {n!r}.")
+    if energy not in ("cvt", "odt"):
+        raise ValueError(f"`energy` must be 'cvt' or 'odt', got {energy!r}.")
+    for name, value in (("coarse", coarse), ("coarse_steps", coarse_steps)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"`{name}` must be a positive integer, got {value!r}.")
+    if isinstance(level_steps, bool) or not isinstance(level_steps, int) or level_steps < 0:
+        raise ValueError(f"`level_steps` must be a non-negative integer, got {level_steps!r}.")
+    if rho is not None:
+        # on the domain itself, before any work (the energies check it again per mesh)
+        probe = initial_mesh(domain, min(int(n), 2000), seed=seed)
+        check_density(as_density(rho), np.asarray(probe.points), "rho")
+    levels = 0
+    while n / 4 ** (levels + 1) >= coarse:
+        levels += 1
+    mesh, _ = _coarse_start(domain, int(n), levels, seed)
+    if method is None:
+        method = default_method(energy)
+    kw = dict(rho=rho, domain=domain, **options)
+    if energy == "odt":
+        kw["u"] = u
+    elif u is not None:
+        raise ValueError("`u` is an ODT parameter; the CVT energy takes no `u`.")
+    t0 = time.perf_counter()
+    compile_s = 0.0
+    records = []
+    sol = None
+    for level in range(levels + 1):
+        if level > 0:
+            mesh = split_uniform(sol.mesh, domain)
+            mesh, _ = flip_to_delaunay(mesh)
+        steps = coarse_steps if level == 0 else level_steps
+        if steps == 0:
+            continue
+        t = time.perf_counter()
+        fix = options.get("fix_boundary", None if (level == 0 and rho is not None) else True)
+        sol = optimize(mesh, energy, method, max_steps=steps, **{**kw, "fix_boundary": fix})
+        compile_s += sol.compile_time_s or 0.0
+        records.append(
+            dict(
+                n_points=sol.mesh.n_points,
+                n_steps=sol.n_steps,
+                result=sol.result_name,
+                wall_time_s=time.perf_counter() - t,
+            )
+        )
+    if sol is None or sol.mesh.n_points != mesh.n_points:
+        # level_steps=0: return the refined, unoptimised mesh
+        sol = Solution(mesh=mesh, result=0, n_steps=0, history={})
+    return Solution(
+        mesh=sol.mesh,
+        result=sol.result,
+        n_steps=sol.n_steps,
+        history=sol.history,
+        wall_time_s=time.perf_counter() - t0,
+        compile_time_s=compile_s,
+        levels=tuple(records),
+    )

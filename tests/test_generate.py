@@ -1,0 +1,102 @@
+"""Coarse-to-fine generation: the 1:4 split is a valid refinement, and `generate_mesh`
+hits the vertex count and the quality it claims, on starts and domains it was not tuned
+on.
+
+Oracles: exact integer orientations (tests/helpers.py), Euler's counts for the split,
+the domain's own area and boundary, and the independent hexagonal bounds on the energies
+(5/(18 sqrt 3) for N E_CVT, 1/sqrt 3 for N_T Q_ODT), which no mesh can beat.
+"""
+
+import numpy as np
+import pytest
+from helpers import exact_orientations
+
+import diffmesh as dm
+
+
+HEX_CVT = 5 / (18 * np.sqrt(3))  # 0.16038
+
+
+def _angles(mesh):
+    p = np.asarray(mesh.points)
+    t = np.asarray(mesh.triangles)
+    out = []
+    for k in range(3):
+        a, b, c = p[t[:, k]], p[t[:, (k + 1) % 3]], p[t[:, (k + 2) % 3]]
+        u, v = b - a, c - a
+        out.append(
+            np.degrees(
+                np.arctan2(np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]), np.sum(u * v, axis=1))
+            )
+        )
+    return np.stack(out, axis=1)
+
+
+@pytest.mark.parametrize(
+    "domain", [dm.unit_square(), dm.l_shape(), dm.square_with_hole()], ids=["square", "L", "hole"]
+)
+def test_split_uniform_is_a_valid_nested_refinement(domain):
+    mesh = dm.initial_mesh(domain, 300, seed=11)
+    fine = dm.split_uniform(mesh, domain)
+    n, t, b = mesh.n_points, mesh.n_triangles, len(mesh.boundary_edges())
+    e = (3 * t + b) // 2
+    assert (fine.n_points, fine.n_triangles) == (n + e, 4 * t)
+    assert len(fine.boundary_edges()) == 2 * b
+    assert (exact_orientations(np.asarray(fine.points), fine.triangles) > 0).all()
+    area = lambda m: float(np.sum(np.asarray(dm.triangle_areas(m))))  # noqa: E731
+    assert area(fine) == pytest.approx(domain.area, rel=1e-12)
+    # old vertices keep their place and number; children are similar to the parent
+    assert np.array_equal(np.asarray(fine.points)[:n], np.asarray(mesh.points))
+    parent = np.sort(_angles(mesh), axis=1)
+    child = np.sort(_angles(fine)[:t], axis=1)  # first children: (a, m_ab, m_ca)
+    assert np.allclose(child, parent, atol=1e-9)
+    assert dm.check_mesh(fine) == []
+
+
+def test_generate_mesh_count_validity_and_quality():
+    sq = dm.unit_square()
+    n = 2500
+    sol = dm.generate_mesh(sq, n, coarse=500, coarse_steps=150, level_steps=20, seed=4)
+    m = sol.mesh
+    assert abs(m.n_points - n) <= 0.02 * n
+    assert [lv["n_points"] for lv in sol.levels][-1] == m.n_points
+    assert len(sol.levels) == 2
+    assert (exact_orientations(np.asarray(m.points), m.triangles) > 0).all()
+    assert int(dm.count_illegal(m)) == 0
+    ang = _angles(m)
+    assert ang.min() >= 30.0 and ang.max() <= 120.0
+    ne = m.n_points * float(dm.CVTEnergy(domain=sq)(m.points, m))
+    # measured 0.1692 here (seed 4); the boundary layer keeps small meshes above the hexagonal
+    # bound, which no mesh beats
+    assert HEX_CVT < ne < 0.172
+    corners = np.asarray(sq.vertices)
+    for c in corners:
+        assert np.min(np.linalg.norm(np.asarray(m.points) - c, axis=1)) == 0.0
+
+
+def test_generate_mesh_bad_input():
+    sq = dm.unit_square()
+    with pytest.raises(ValueError, match="`n`"):
+        dm.generate_mesh(sq, 2)
+    with pytest.raises(ValueError, match="`n`"):
+        dm.generate_mesh(sq, 100.5)
+    with pytest.raises(ValueError, match="`domain`"):
+        dm.generate_mesh(np.eye(2), 100)
+    with pytest.raises(ValueError, match="`energy`"):
+        dm.generate_mesh(sq, 100, "laplace")
+    with pytest.raises(ValueError, match="`rho`.*negative"):
+        dm.generate_mesh(sq, 100, rho=lambda x: x[0] - 0.5)
+    with pytest.raises(ValueError, match="`rho`.*not finite"):
+        dm.generate_mesh(sq, 100, rho=lambda x: 1.0 / x[0])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [1, 2])
+@pytest.mark.parametrize("domain", ["l_shape", "disk", "square_with_hole"])
+def test_generate_mesh_other_domains(domain, seed):
+    dom = getattr(dm, domain)()
+    sol = dm.generate_mesh(dom, 6000, coarse=1000, seed=seed)
+    m = sol.mesh
+    assert abs(m.n_points - 6000) <= 0.02 * 6000
+    assert (exact_orientations(np.asarray(m.points), m.triangles) > 0).all()
+    assert _angles(m).min() >= 25.0
