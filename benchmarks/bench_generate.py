@@ -75,13 +75,54 @@ def child(n, seed, how, cache):
     return json.loads(row[4:])
 
 
+def table(doc: dict) -> str:
+    """The README table of a results file (benchmarks/README.md, "generate" markers)."""
+    meta = doc["meta"]
+    lines = [
+        f"Measured {meta['date']}, {meta['cpus']} CPUs ({meta['machine']}), "
+        f"Python {meta['python']}; `{meta['command']}`.",
+        "",
+        "| method | n | seed | vertices | N·E_CVT | N_T·Q_ODT | min / max angle | "
+        "process s | of which compile s | cache |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in doc["rows"]:
+        how = "generate_mesh" if r["how"] == "generate" else "Lloyd 300 steps, one level"
+        lines.append(
+            f"| {how} | {r['n']} | {r['seed']} | {r['n_points']} | {r['NE_cvt']:.5f} | "
+            f"{r['NTQ_odt']:.4f} | {r['min_angle_deg']:.1f}° / {r['max_angle_deg']:.1f}° | "
+            f"{r['process_s']:.1f} | {r['compile_s']:.1f} | {r['cache']} |"
+        )
+    return "\n".join(lines)
+
+
+def write_readme(doc: dict) -> None:
+    from diffmesh.io import write_text_atomic
+
+    path = os.path.join(os.path.dirname(__file__), "README.md")
+    with open(path) as fh:
+        text = fh.read()
+    begin, end = "<!-- generate:begin -->", "<!-- generate:end -->"
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    write_text_atomic(path, f"{head}{begin}\n{table(doc)}\n{end}{tail}")
+
+
 def main():
     ap = argparse.ArgumentParser()
+    ap.add_argument(
+        "--table", action="store_true", help="only rewrite the README table from the results"
+    )
     ap.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--baseline", action="store_true", help="also one-level Lloyd (cold)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
+    out = os.path.join(args.out, "generate.json")
+    if args.table:
+        with open(out) as fh:
+            write_readme(json.load(fh))
+        return
     rows = []
     for n in args.sizes:
         for seed in args.seeds:
@@ -105,9 +146,9 @@ def main():
     os.makedirs(args.out, exist_ok=True)
     from diffmesh.io import write_text_atomic
 
-    write_text_atomic(
-        os.path.join(args.out, "generate.json"), json.dumps(dict(meta=meta, rows=rows), indent=1)
-    )
+    doc = dict(meta=meta, rows=rows)
+    write_text_atomic(out, json.dumps(doc, indent=1))
+    write_readme(doc)
 
 
 if __name__ == "__main__":

@@ -117,11 +117,13 @@ def solver_options(cfg: DictConfig) -> SolverOptions:
 
 @dataclass
 class OutputConfig:
-    """`figures`: write PNGs; `quiet`: print nothing but errors; `progress`: a bar."""
+    """`figures`: write PNGs; `quiet`: print nothing but errors; `progress`: a bar;
+    `overwrite`: write into an `output_dir` that already holds files (else refused)."""
 
     figures: bool = True
     quiet: bool = False
     progress: bool = True
+    overwrite: bool = False
 
 
 @dataclass
@@ -236,7 +238,7 @@ def validate_config(cfg: DictConfig) -> None:
         if value < minimum:
             raise ConfigError(f"config key {key!r} must be >= {minimum}, got {value!r}.")
 
-    positive("mesh.n", 4)
+    positive("mesh.n", 3)  # as initial_mesh
     positive("mesh.seed", 0)
     positive("solver.chunk")
     positive("domain.n_sides", 3)

@@ -176,7 +176,13 @@ def generate_mesh(
             continue
         t = time.perf_counter()
         fix = options.get("fix_boundary", None if (level == 0 and rho is not None) else True)
-        sol = optimize(mesh, energy, method, max_steps=steps, **{**kw, "fix_boundary": fix})
+        extra = {"fix_boundary": fix}
+        if energy == "odt" and level == 0 and "warm_start" not in options:
+            # from a random start the ODT fixed point stalls in poor minima; Lloyd first
+            # (SolverOptions.warm_start), the ODT method for the last fifth
+            extra["warm_start"] = steps - max(1, steps // 5)
+            steps = max(1, steps // 5)
+        sol = optimize(mesh, energy, method, max_steps=steps, **{**kw, **extra})
         compile_s += sol.compile_time_s or 0.0
         records.append(
             dict(

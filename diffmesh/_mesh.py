@@ -168,6 +168,7 @@ class Mesh(eqx.Module):
                 f"`triangles`: vertex {v} has more than two boundary edges (the mesh is "
                 "pinched there and is not a manifold with boundary)."
             )
+        _check_boundary_loops(pts, tri, nbr, b_from, b_to)
         nxt = np.full(n, -1, dtype=np.int64)
         prv = np.full(n, -1, dtype=np.int64)
         nxt[b_from] = b_to
@@ -405,6 +406,74 @@ def _check_vertex_stars(pts, tri, nbr):
         )
 
 
+def _check_boundary_loops(pts, tri, nbr, b_from, b_to, chunk=2048):
+    """Overlaps that no vertex star shows: boundary edges that cross, and a connected
+    component inside another (two triangles that share no vertex).
+
+    With every star a single disk (`_check_vertex_stars`), the mesh maps each component
+    onto the plane locally one-to-one; it is one-to-one overall when the boundary curves
+    neither cross nor touch, and no component lies inside another one's region (winding
+    number 0 of one of its boundary vertices about the other components' boundaries).
+    """
+    p = pts.astype(np.float64)
+    a, b = p[b_from], p[b_to]
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    m = len(b_from)
+    for start in range(0, m, chunk):
+        i = np.arange(start, min(start + chunk, m))
+        # bounding boxes first: most pairs are far apart
+        near = np.all(lo[i, None] <= hi[None, :], axis=-1) & np.all(
+            lo[None, :] <= hi[i, None], axis=-1
+        )
+        ii, jj = np.nonzero(near)
+        ii = i[ii]
+        keep = ii < jj
+        ii, jj = ii[keep], jj[keep]
+        shared = (
+            (b_from[ii] == b_from[jj])
+            | (b_from[ii] == b_to[jj])
+            | (b_to[ii] == b_from[jj])
+            | (b_to[ii] == b_to[jj])
+        )
+        ii, jj = ii[~shared], jj[~shared]
+        if ii.size == 0:
+            continue
+        d1 = cross2(b[ii] - a[ii], a[jj] - a[ii])
+        d2 = cross2(b[ii] - a[ii], b[jj] - a[ii])
+        d3 = cross2(b[jj] - a[jj], a[ii] - a[jj])
+        d4 = cross2(b[jj] - a[jj], b[ii] - a[jj])
+        # proper crossings and touchings (an end point on the other edge) both overlap
+        hit = (d1 * d2 <= 0) & (d3 * d4 <= 0)
+        if hit.any():
+            k = int(np.argmax(hit))
+            raise ValueError(
+                "`triangles` overlap: boundary edges "
+                f"({b_from[ii[k]]}, {b_to[ii[k]]}) and ({b_from[jj[k]]}, {b_to[jj[k]]}) cross."
+            )
+    # components, by triangle adjacency
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    t, k = np.nonzero(nbr >= 0)
+    graph = coo_matrix((np.ones(t.size), (t, nbr[t, k])), shape=(len(tri), len(tri)))
+    n_comp, label = connected_components(graph, directed=False)
+    if n_comp == 1:
+        return
+    comp_of_edge = label[np.nonzero(nbr < 0)[0]]
+    for c in range(n_comp):
+        mine = comp_of_edge == c
+        if not mine.any():
+            continue
+        x = p[b_from[np.argmax(mine)]]
+        u, v = a[~mine] - x, b[~mine] - x
+        winding = np.sum(np.arctan2(cross2(u, v), np.sum(u * v, axis=1))) / (2 * np.pi)
+        if abs(winding) > 0.5:
+            raise ValueError(
+                f"`triangles` overlap: the component with vertex {int(b_from[np.argmax(mine)])} "
+                "lies inside another component."
+            )
+
+
 def _tag_from_geometry(pts, nxt, prv, tol):
     n = pts.shape[0]
     kind = np.zeros(n, dtype=np.int64)
@@ -518,7 +587,9 @@ def check_mesh(mesh: Mesh, reference: Mesh | None = None) -> list[str]:
     Checks: index range; every triangle strictly counter-clockwise; `neighbors` equal to
     the adjacency recomputed from `triangles` (so symmetric, no duplicate or missing
     edges, every edge in at most two triangles); constrained flags equal on both sides of
-    an edge and set on every boundary edge; with a `reference` mesh (e.g. before flips),
+    an edge and set on every boundary edge; no overlapping triangles (vertex stars that
+    wrap twice, crossing boundary curves, a component inside another); with a `reference`
+    mesh (e.g. before flips),
     the same points and the same constrained and boundary edges.
     """
     problems: list[str] = []
@@ -558,6 +629,14 @@ def check_mesh(mesh: Mesh, reference: Mesh | None = None) -> list[str]:
             problems.append("constrained flags differ across an edge")
     if not con[~inner].all():
         problems.append("a boundary edge is not constrained")
+    if not problems:
+        # overlaps: stars that wrap twice, boundary curves that cross, nested components
+        bt, bk = np.nonzero(~inner)
+        try:
+            _check_vertex_stars(pts, tri, nbr)
+            _check_boundary_loops(pts, tri, nbr, tri[bt, _NEXT[bk]], tri[bt, _PREV[bk]])
+        except ValueError as e:
+            problems.append(str(e).replace("`triangles` ", "triangles "))
     if reference is not None:
         if not np.array_equal(np.asarray(reference.points), pts):
             problems.append("points changed")

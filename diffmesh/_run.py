@@ -164,6 +164,11 @@ def run_experiment(
     **Returns:** `(metrics dict, output folder)`.
     """
     out = Path(output_dir or cfg.output_dir or default_output_dir(cfg.name))
+    if out.is_dir() and any(out.iterdir()) and not cfg.output.overwrite:
+        raise ValueError(
+            f"`output_dir` {str(out)!r} is not empty: choose another folder or pass "
+            "output.overwrite=true (its files would be replaced)."
+        )
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
     domain = build_domain(cfg)

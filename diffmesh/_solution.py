@@ -55,10 +55,12 @@ class Solution(eqx.Module):
     **Fields:** `mesh` (the final mesh, always valid), `result` (a `Result` code),
     `n_steps`, `history` (dict of per-iteration arrays, keys `HISTORY_KEYS`; entry `k`
     describes the mesh after iteration `k`, entry 0 the initial mesh), `wall_time_s` and
-    `compile_time_s` (`None` from `Optimizer.solve`, which runs inside the caller's
+    `compile_time_s` (the first compiled call: compilation plus one iteration, or plus
+    the first `chunk`; `None` from `Optimizer.solve`, which runs inside the caller's
     `jit`). From `optimize` the history holds NumPy arrays of length `n_steps + 1`; from
     `Optimizer.solve` JAX arrays of length `max_steps + 1`, zero after `n_steps`.
-    `levels` (from `generate_mesh` only): one dict per level.
+    `levels` (from `generate_mesh`): one dict per level; `stages` (from `optimize` with
+    `warm_start`): the warm start's and the method's steps and times.
     """
 
     mesh: Mesh
@@ -68,6 +70,7 @@ class Solution(eqx.Module):
     wall_time_s: float | None = None
     compile_time_s: float | None = None
     levels: tuple | None = None
+    stages: tuple | None = None
 
     @property
     def result_name(self) -> str:

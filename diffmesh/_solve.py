@@ -20,6 +20,7 @@ benchmarks/README.md.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 
@@ -41,6 +42,7 @@ from ._options import (
     FLIP_SCHEDULES,
     METHODS,
     SOLVER_METHODS,
+    OptionError,
     SolverOptions,
 )
 from ._problem import Problem
@@ -314,7 +316,9 @@ def make_optimizer(
     if method in FIXED_POINT_METHODS:
         algorithm = FixedPoint(FeasibleBacktracking(safety=options.safety))
     else:
-        algorithm = Minimiser(make_minimiser(method), memory=options.memory)
+        algorithm = Minimiser(
+            make_minimiser(method), memory=options.memory, precondition=options.precondition
+        )
     return Optimizer(
         problem=problem,
         method=algorithm,
@@ -369,10 +373,17 @@ def optimize(
 
     **Returns:** a `Solution`.
     """
+    if options is None:
+        options = SolverOptions.from_kwargs(**kwargs)
+        kwargs = {}
+    stages = None
+    if isinstance(options, SolverOptions) and options.warm_start > 0:
+        mesh, warm = _lloyd_warm_start(mesh, energy, rho, domain, options, reorder)
+        stages = (warm,)
     opt = make_optimizer(
         mesh, energy, method, rho=rho, u=u, domain=domain, options=options, **kwargs
     )
-    return drive(
+    sol = drive(
         opt,
         mesh,
         reorder=reorder,
@@ -380,6 +391,46 @@ def optimize(
         stop=stop,
         on_chunk=None if progress is None else lambda c: progress(int(c.k), float(c.energy)),
     )[0]
+    if stages is None:
+        return sol
+    main = dict(stage=opt.method_name, n_steps=sol.n_steps, result=sol.result_name)
+    return Solution(
+        mesh=sol.mesh,
+        result=sol.result,
+        n_steps=sol.n_steps,
+        history=sol.history,
+        wall_time_s=sol.wall_time_s + stages[0]["wall_time_s"],
+        compile_time_s=sol.compile_time_s + stages[0]["compile_time_s"],
+        stages=stages + (dict(main, wall_time_s=sol.wall_time_s),),
+    )
+
+
+def _lloyd_warm_start(mesh, energy, rho, domain, options, reorder):
+    """`options.warm_start` Lloyd iterations for an ODT run, with its density and
+    boundary rule: `(mesh, stage record)`."""
+    if isinstance(energy, str):
+        if energy != "odt":
+            raise OptionError("warm_start", "`warm_start` applies to the ODT energy only.")
+    elif getattr(energy, "fixed_point_method", None) != "odt-fixed-point":
+        raise OptionError("warm_start", "`warm_start` applies to the ODT energy only.")
+    else:
+        rho = energy.rho
+    fix = options.fix_boundary
+    if fix is None:
+        fix = ODTEnergy.fixes_boundary_by_default
+    lloyd = dataclasses.replace(
+        options, max_steps=options.warm_start, warm_start=0, fix_boundary=fix
+    )
+    cvt = _energy_by_name("cvt", rho, None, domain, lloyd)
+    sol = optimize(mesh, cvt, "cvt-lloyd", domain=domain, reorder=reorder, options=lloyd)
+    record = dict(
+        stage="cvt-lloyd warm start",
+        n_steps=sol.n_steps,
+        result=sol.result_name,
+        wall_time_s=sol.wall_time_s,
+        compile_time_s=sol.compile_time_s,
+    )
+    return sol.mesh, record
 
 
 def drive(
@@ -407,15 +458,20 @@ def drive(
     if reorder:
         mesh, order = spatial_order(mesh)
     max_steps = opt.max_steps
+    # without a chunk the first call is one iteration, so that `compile_time_s` is the
+    # compilation plus one iteration rather than the whole run
+    first = 1
     if chunk is None:
         chunk = max_steps
-    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+    elif isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise ValueError(f"`chunk` must be a positive integer, got {chunk!r}.")
+    else:
+        first = min(chunk, max_steps)
     if on_compile is not None:
         on_compile()
     t0 = time.perf_counter()
     carry = jax.block_until_ready(_jit_init(opt, mesh))
-    carry = jax.block_until_ready(_jit_run(opt, carry, jnp.int32(min(chunk, max_steps))))
+    carry = jax.block_until_ready(_jit_run(opt, carry, jnp.int32(first)))
     compile_and_first = time.perf_counter() - t0
     t1 = time.perf_counter()
     stopped = False

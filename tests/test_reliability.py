@@ -29,3 +29,45 @@ def test_linear_u_is_refused_but_isolated_flat_points_are_not():
         dm.optimize(mesh, dm.ODTEnergy(u=lambda x: x[0] ** 2), max_steps=2)
     # x^4 + y^4 is strictly convex with a singular Hessian only at the origin (a corner)
     dm.ODTEnergy(u=lambda x: x[0] ** 4 + x[1] ** 4).validate(mesh)
+
+
+def _square_with_hole_mesh():
+    return dm.initial_mesh(dm.square_with_hole(), 300, seed=3)
+
+
+def test_overlapping_triangles_that_share_no_vertex_are_refused():
+    two = np.array([[0, 0], [1, 0], [0, 1], [0.2, 0.2], [1.2, 0.2], [0.2, 1.2]], float)
+    with pytest.raises(ValueError, match="overlap: boundary edges .* cross"):
+        dm.Mesh.from_arrays(two, [[0, 1, 2], [3, 4, 5]])
+    hexagon = np.stack([np.cos(np.arange(6) * np.pi / 3), np.sin(np.arange(6) * np.pi / 3)], 1)
+    with pytest.raises(ValueError, match="overlap"):  # the star of David: no vertex inside
+        dm.Mesh.from_arrays(hexagon, [[0, 2, 4], [1, 3, 5]])
+    nested = np.array([[0, 0], [4, 0], [0, 4], [0.5, 0.5], [1, 0.5], [0.5, 1]], float)
+    with pytest.raises(ValueError, match="inside another component"):
+        dm.Mesh.from_arrays(nested, [[0, 1, 2], [3, 4, 5]])
+    # check_mesh sees the same on a Mesh built around the constructor's checks
+    good = dm.Mesh.from_arrays(nested[:3], [[0, 1, 2]])
+    bad = dm.Mesh.from_arrays(nested[3:], [[0, 1, 2]])
+    # (the plain constructor does no validation)
+    merged = good.replace(
+        points=jnp.concatenate([good.points, bad.points]),
+        triangles=jnp.concatenate([good.triangles, bad.triangles + 3]),
+        neighbors=jnp.concatenate(
+            [good.neighbors, jnp.where(bad.neighbors >= 0, bad.neighbors + 1, -1)]
+        ),
+        constrained=jnp.concatenate([good.constrained, bad.constrained]),
+        vertex_kind=jnp.concatenate([good.vertex_kind, bad.vertex_kind]),
+        vertex_segment=jnp.concatenate([good.vertex_segment, -jnp.ones(3, jnp.int32)]),
+    )
+    assert any("inside another component" in m for m in dm.check_mesh(merged))
+
+
+def test_separate_components_and_a_component_in_a_hole_are_accepted():
+    far = np.array([[0, 0], [1, 0], [0, 1], [3, 3], [4, 3], [3, 4]], float)
+    assert dm.Mesh.from_arrays(far, [[0, 1, 2], [3, 4, 5]]).n_triangles == 2
+    m = _square_with_hole_mesh()
+    island = np.array([[0.45, 0.45], [0.55, 0.45], [0.5, 0.55]])  # inside the hole
+    pts = np.concatenate([np.asarray(m.points), island])
+    tris = np.concatenate([np.asarray(m.triangles), [[m.n_points, m.n_points + 1, m.n_points + 2]]])
+    both = dm.Mesh.from_arrays(pts, tris)
+    assert dm.check_mesh(both) == []

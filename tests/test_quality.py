@@ -1,0 +1,43 @@
+"""Issue 12 (mesh quality): the Lloyd warm start takes the ODT methods out of the fixed
+point's poor minima, on starts it was not tuned on.
+
+Oracle: the same start and the same iteration budget without the warm start, and the
+equilateral bound 1/sqrt(3) on N_T Q_ODT, which no mesh beats.
+"""
+
+import numpy as np
+import pytest
+from helpers import exact_orientations
+
+import diffmesh as dm
+
+
+EQUILATERAL_ODT = 1 / np.sqrt(3)
+
+
+def _ntq(mesh):
+    return mesh.n_triangles * float(dm.ODTEnergy()(mesh.points, mesh))
+
+
+def test_lloyd_warm_start_beats_the_plain_odt_fixed_point():
+    sq = dm.unit_square()
+    start = dm.initial_mesh(sq, 1200, seed=23)
+    plain = dm.optimize(start, "odt", max_steps=150)
+    warm = dm.optimize(start, "odt", max_steps=30, warm_start=120, domain=sq)
+    assert [s["stage"] for s in warm.stages] == ["cvt-lloyd warm start", "odt-fixed-point"]
+    assert warm.stages[0]["n_steps"] == 120 or warm.stages[0]["result"] != "max_steps_reached"
+    q_plain, q_warm = _ntq(plain.mesh), _ntq(warm.mesh)
+    assert EQUILATERAL_ODT < q_warm < q_plain - 0.01
+    # the boundary stays where it was (ODT's default rule, kept by the warm start)
+    b = np.asarray(start.vertex_kind) > 0
+    assert np.array_equal(np.asarray(warm.mesh.points)[b], np.asarray(start.points)[b])
+    assert (exact_orientations(np.asarray(warm.mesh.points), warm.mesh.triangles) > 0).all()
+    assert warm.history["min_angle_deg"][-1] >= 30.0
+
+
+def test_warm_start_is_for_odt_only():
+    mesh = dm.initial_mesh(dm.unit_square(), 100, seed=0)
+    with pytest.raises(ValueError, match="`warm_start` applies to the ODT energy"):
+        dm.optimize(mesh, "cvt", warm_start=5, domain=dm.unit_square())
+    with pytest.raises(ValueError, match="`warm_start` must be an integer >= 0"):
+        dm.optimize(mesh, "odt", warm_start=-1)
