@@ -7,8 +7,7 @@ N_T Q_ODT, N E_CVT (cells clipped to the square), min angle, the number of trian
 below 20 degrees and the iterations.
 
 Variants: the ODT fixed point (300 steps) against the same after a Lloyd warm start
-(`warm_start=250`, then 50 steps); ODT L-BFGS (200 steps) with and without the diagonal
-preconditioning (`precondition=True`).
+(`warm_start=250`, then 50 steps); ODT L-BFGS (200 steps).
 
 Run:  python benchmarks/bench_quality.py --sizes 10000 --seeds 0 1
 Writes benchmarks/results/quality.json and the table in benchmarks/README.md.
@@ -37,11 +36,6 @@ VARIANTS = {
         dict(max_steps=50, warm_start=250),
     ),
     "lbfgs (odt), 200 steps": ("odt", "lbfgs", dict(max_steps=200)),
-    "lbfgs (odt), precondition, 200 steps": (
-        "odt",
-        "lbfgs",
-        dict(max_steps=200, precondition=True),
-    ),
 }
 
 
@@ -74,7 +68,7 @@ def table(doc):
         f"Python {meta['python']}; `{meta['command']}`.",
         "",
         "| variant | N | seed | N_T·Q_ODT | N·E_CVT | min angle | triangles < 20° | "
-        "iterations | wall s (with compile) |",
+        "iterations | wall s (the first seed of a size includes compilation) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in doc["rows"]:

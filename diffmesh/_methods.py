@@ -19,7 +19,6 @@ import optimistix as optx
 
 from ._descent import diagonal_newton_direction
 from ._dtype import for_predicates
-from ._geometry import signed_areas
 from ._problem import Problem
 from ._search import FeasibleBacktracking
 
@@ -148,61 +147,32 @@ class Minimiser(AbstractMethod):
 
     solver: optx.AbstractMinimiser
     memory: str = eqx.field(static=True, default="keep")
-    precondition: bool = eqx.field(static=True, default=False)
     stall_patience: ClassVar[int] = 20
     needs_update: ClassVar[bool] = False
 
-    # The solver works in y = s * p (per vertex), s_i = sqrt(w_i / mean w) with
-    # w_i = sum of the areas of the triangles at vertex i at the start: the energies'
-    # Hessian diagonal is about 2 w_i / 3 (ODT) or 2 m_i (CVT), so in y it is about
-    # constant and the identity start of a quasi-Newton method is the diagonal Newton
-    # (fixed-point-like) step at every vertex, fine and coarse alike. `s` is fixed for
-    # the run so that curvature pairs stay comparable across steps.
-
-    def _scale(self, mesh):
-        p = for_predicates(mesh.points)
-        if not self.precondition:
-            return jnp.ones((p.shape[0], 1), p.dtype)
-        area = jnp.abs(signed_areas(p, mesh.triangles))
-        w = jnp.zeros(p.shape[0], p.dtype).at[mesh.triangles.reshape(-1)].add(jnp.repeat(area, 3))
-        return jnp.sqrt(w / jnp.mean(w))[:, None]
-
-    @staticmethod
-    def _fn(problem):
-        def fn(y, args):
-            mesh, scale = args
-            return problem.objective(y / scale, mesh)
-
-        return fn
-
-    def _full_init(self, problem, y, mesh, scale):
+    def _full_init(self, problem, y, mesh):
         f_struct = jax.ShapeDtypeStruct((), y.dtype)
-        return self.solver.init(
-            self._fn(problem), y, (mesh, scale), {}, f_struct, None, frozenset()
-        )
+        return self.solver.init(problem.objective, y, mesh, {}, f_struct, None, frozenset())
 
-    def _array_init(self, problem, y, mesh, scale):
-        return eqx.filter(self._full_init(problem, y, mesh, scale), eqx.is_array)
+    def _array_init(self, problem, y, mesh):
+        return eqx.filter(self._full_init(problem, y, mesh), eqx.is_array)
 
     def init(self, problem, mesh, evaluation):
-        scale = self._scale(mesh)
-        y = for_predicates(mesh.points) * scale
-        return y, self._array_init(problem, y, mesh, scale), scale
+        y = for_predicates(mesh.points)
+        return y, self._array_init(problem, y, mesh)
 
     def step(self, problem, mesh, state, energy, k):
-        y, arrays, scale = state
+        y, arrays = state
         old = mesh.points
-        static = eqx.partition(self._full_init(problem, y, mesh, scale), eqx.is_array)[1]
+        static = eqx.partition(self._full_init(problem, y, mesh), eqx.is_array)[1]
         full = eqx.combine(arrays, static)
-        y, full, _ = self.solver.step(self._fn(problem), y, (mesh, scale), {}, full, frozenset())
+        y, full, _ = self.solver.step(problem.objective, y, mesh, {}, full, frozenset())
         arrays = eqx.filter(full, eqx.is_array)
-        mesh = mesh.with_points(problem.project(mesh, (y / scale).astype(old.dtype), old))
+        mesh = mesh.with_points(problem.project(mesh, y.astype(old.dtype), old))
         mesh, n_flips = problem.flip_if_due(mesh, k)
         reset = jnp.asarray(False)
         if self.memory == "reset":
             reset = n_flips > 0
-            arrays = jax.lax.cond(
-                reset, lambda: self._array_init(problem, y, mesh, scale), lambda: arrays
-            )
+            arrays = jax.lax.cond(reset, lambda: self._array_init(problem, y, mesh), lambda: arrays)
         e, g, _ = problem.evaluate(mesh, with_update=False)
-        return Step(mesh, n_flips, e, g, jnp.asarray(1.0, old.dtype), reset, (y, arrays, scale))
+        return Step(mesh, n_flips, e, g, jnp.asarray(1.0, old.dtype), reset, (y, arrays))

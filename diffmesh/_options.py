@@ -65,13 +65,10 @@ class SolverOptions:
       `False` uses autodiff and `update` everywhere (the reference they are tested
       against).
     - `warm_start`: for the ODT energy, this many Lloyd (CVT) iterations first, with the
-      same density and boundary rule, then the method (0: none). The ODT fixed point
-      stalls in poor local minima from random starts (N_T Q 0.621 after 300 iterations
-      at N = 1e4) where CVT meshes of the same points measure 0.590 in the ODT energy;
-      250 Lloyd + 50 ODT iterations reach 0.588 (benchmarks/README.md).
-    - `precondition`: the optimistix minimisers work in coordinates scaled per vertex by
-      the square root of its star's area (the energies' Hessian diagonal), so that their
-      identity start is a diagonal Newton step (`_methods.Minimiser`).
+      same density and boundary rule, then the method (0: none). From random starts the
+      ODT fixed point stalls in poor local minima: N_T Q 0.620-0.622 after 300
+      iterations at N = 1e4 and 1e5 (two seeds each), against 0.588-0.589 for
+      `warm_start=250` plus 50 iterations (benchmarks/results/quality.json).
     """
 
     max_steps: int = 200
@@ -88,7 +85,6 @@ class SolverOptions:
     capacity: int | None = None
     fast: bool = True
     warm_start: int = 0
-    precondition: bool = False
 
     def __post_init__(self):
         _positive_int("max_steps", self.max_steps)
@@ -120,10 +116,6 @@ class SolverOptions:
         if not isinstance(self.fast, bool):
             raise OptionError("fast", f"`fast` must be True or False, got {self.fast!r}.")
         _positive_int("warm_start", self.warm_start, 0)
-        if not isinstance(self.precondition, bool):
-            raise OptionError(
-                "precondition", f"`precondition` must be True or False, got {self.precondition!r}."
-            )
 
     @classmethod
     def from_kwargs(cls, **kwargs) -> SolverOptions:

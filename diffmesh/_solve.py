@@ -316,9 +316,7 @@ def make_optimizer(
     if method in FIXED_POINT_METHODS:
         algorithm = FixedPoint(FeasibleBacktracking(safety=options.safety))
     else:
-        algorithm = Minimiser(
-            make_minimiser(method), memory=options.memory, precondition=options.precondition
-        )
+        algorithm = Minimiser(make_minimiser(method), memory=options.memory)
     return Optimizer(
         problem=problem,
         method=algorithm,
