@@ -1,0 +1,66 @@
+"""Benchmark: per-iteration time of the first and the later ODT fixed-point iterations at
+N = 1e5, timed one iteration per compiled call (`chunk=1`, so each time includes one
+host round trip), for the code in whatever `diffmesh` is imported (run it with
+`PYTHONPATH=<old checkout>` from outside the repository to time an older commit).
+
+Run:  python benchmarks/bench_first_iterations.py --out FILE.json   (appends one row)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import time
+
+import numpy as np
+
+import diffmesh as dm
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, default=100_000)
+    ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args()
+    m = dm.initial_mesh(dm.unit_square(), args.n, seed=0)
+    stamps = []
+    sol = dm.optimize(
+        m,
+        "odt",
+        "odt-fixed-point",
+        max_steps=args.steps,
+        chunk=1,
+        progress=lambda k, e: stamps.append(time.perf_counter()),
+    )
+    ms = np.diff(stamps) * 1e3  # ms[i]: iteration i + 2 (the first call compiles)
+    root = os.path.dirname(os.path.dirname(dm.__file__))
+    commit = subprocess.run(
+        ["git", "-C", root, "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    row = dict(
+        code=root,
+        commit=commit,
+        n=args.n,
+        iterations_2_to_20_median_ms=float(np.median(ms[:19])),
+        iterations_2_to_20_mean_ms=float(np.mean(ms[:19])),
+        later_median_ms=float(np.median(ms[19:])),
+        final_energy=float(sol.history["energy"][-1]),
+    )
+    rows = []
+    if os.path.exists(args.out):
+        with open(args.out) as fh:
+            rows = json.load(fh)["rows"]
+    rows.append(row)
+    # written here, not by diffmesh.io: older commits lack write_text_atomic
+    tmp = args.out + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(dict(rows=rows), fh, indent=1)
+    os.replace(tmp, args.out)
+    print(json.dumps(row))
+
+
+if __name__ == "__main__":
+    main()
