@@ -71,3 +71,25 @@ def test_separate_components_and_a_component_in_a_hole_are_accepted():
     tris = np.concatenate([np.asarray(m.triangles), [[m.n_points, m.n_points + 1, m.n_points + 2]]])
     both = dm.Mesh.from_arrays(pts, tris)
     assert dm.check_mesh(both) == []
+
+
+def test_host_checks_skip_cleanly_under_jit_and_vmap():
+    import equinox as eqx
+    import jax
+
+    mesh = dm.initial_mesh(dm.unit_square(), 120, seed=6)
+    for energy in (dm.ODTEnergy(), dm.CVTEnergy(domain=dm.unit_square())):
+
+        def checked_value(m, energy=energy):
+            energy.validate(m)  # skipped on tracers: no TracerArrayConversionError
+            return energy.for_mesh(m).value(m)
+
+        expected = float(energy.for_mesh(mesh).value(mesh))
+        assert float(eqx.filter_jit(checked_value)(mesh)) == pytest.approx(expected, rel=1e-12)
+        batch = jax.tree.map(lambda x: jnp.stack([x, x]), mesh)
+        vals = eqx.filter_vmap(checked_value)(batch)
+        assert np.allclose(np.asarray(vals), expected, rtol=1e-12)
+    # on concrete input the checks still run
+    flat = dm.Mesh.from_arrays(np.asarray(mesh.points), np.asarray(mesh.triangles))
+    with pytest.raises(ValueError, match="not strictly convex"):
+        dm.ODTEnergy(u=lambda x: x[0]).validate(flat)

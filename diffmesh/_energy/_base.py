@@ -55,6 +55,11 @@ def in_input_dtype(method):
     return eqx.filter_jit(wrapper)
 
 
+def _traced(mesh) -> bool:
+    """Whether the mesh's points are traced (inside `jit`, `vmap`, `grad`)."""
+    return isinstance(mesh.points, jax.core.Tracer)
+
+
 class AbstractEnergy(eqx.Module):
     """A mesh energy $E(P)$ at fixed connectivity, differentiable in the points and in the
     parameters of its density (and convex function).
@@ -135,7 +140,12 @@ class AbstractEnergy(eqx.Module):
         Checks: no inverted or degenerate triangle; $\\rho$ finite and non-negative at the
         vertices and quadrature points of every triangle; then the energy's own `check`
         (for the ODT energy: $u$ convex at the vertices and triangle centroids).
+
+        Host checks need concrete values: under `jit` or `vmap` (traced points) this
+        returns without checking; validate the concrete mesh before tracing.
         """
+        if _traced(mesh):
+            return
         n_bad = int(count_inverted(mesh))
         if n_bad:
             raise ValueError(f"`mesh` has {n_bad} inverted or degenerate triangles.")
@@ -322,8 +332,8 @@ class CVTEnergy(AbstractEnergy):
     def for_mesh(self, mesh: Mesh) -> CVTEnergy:
         """This energy with `algorithm="auto"` resolved on the host for `mesh`: `"fan"`
         where its moments are exact for the mesh, else `"polygon"`."""
-        if self.algorithm != "auto":
-            return self
+        if self.algorithm != "auto" or _traced(mesh):
+            return self  # traced: "auto" stays a lax.cond between the two algorithms
         fan = self._fan_only or bool(self._fan_ok(mesh.points, mesh, self.clipped_count(mesh)))
         # a static field, so not reachable by `eqx.tree_at`: set it on a copy
         out = copy.copy(self)
