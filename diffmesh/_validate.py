@@ -9,6 +9,11 @@ import jax.numpy as jnp
 import numpy as np
 
 
+_MAX_COORDINATE = 1e75
+"""Largest accepted coordinate magnitude: the lifted in-circle determinant multiplies
+fourth powers of coordinate differences, which overflow float64 near 1e77."""
+
+
 def as_points(points, name: str = "points", *, dtype=None) -> np.ndarray:
     """Validate a `(N, 2)` coordinate array: numeric, finite, at least three points."""
     try:
@@ -23,6 +28,12 @@ def as_points(points, name: str = "points", *, dtype=None) -> np.ndarray:
         dtype = arr.dtype if np.issubdtype(arr.dtype, np.floating) else np.float64
     arr = arr.astype(dtype)
     bad = ~np.all(np.isfinite(arr), axis=1)
+    if not bad.any() and arr.size and np.abs(arr).max() > _MAX_COORDINATE:
+        raise ValueError(
+            f"`{name}` has coordinates up to {np.abs(arr).max():.3g}: above {_MAX_COORDINATE:g} "
+            "the in-circle determinants (fourth powers of coordinates) overflow float64; "
+            "rescale the input."
+        )
     if bad.any():
         idx = np.flatnonzero(bad)
         raise ValueError(
