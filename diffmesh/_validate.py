@@ -28,9 +28,10 @@ def as_points(points, name: str = "points", *, dtype=None) -> np.ndarray:
         dtype = arr.dtype if np.issubdtype(arr.dtype, np.floating) else np.float64
     arr = arr.astype(dtype)
     bad = ~np.all(np.isfinite(arr), axis=1)
-    if not bad.any() and arr.size and np.abs(arr).max() > _MAX_COORDINATE:
+    # compared as a Python float: 1e75 overflows a float32 array's dtype
+    if not bad.any() and arr.size and float(np.abs(arr).max()) > _MAX_COORDINATE:
         raise ValueError(
-            f"`{name}` has coordinates up to {np.abs(arr).max():.3g}: above {_MAX_COORDINATE:g} "
+            f"`{name}` has coordinates up to {float(np.abs(arr).max()):.3g}: above {_MAX_COORDINATE:g} "
             "the in-circle determinants (fourth powers of coordinates) overflow float64; "
             "rescale the input."
         )
