@@ -43,13 +43,7 @@ else:  # one level: Lloyd from the random start, the same number of steps as the
     levels = []
 t2 = time.perf_counter()
 m = sol.mesh
-p, t = np.asarray(m.points), np.asarray(m.triangles)
-ang = []
-for k in range(3):
-    a, b, c = p[t[:, k]], p[t[:, (k + 1) % 3]], p[t[:, (k + 2) % 3]]
-    u, v = b - a, c - a
-    ang.append(np.degrees(np.arctan2(np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]), (u * v).sum(1))))
-ang = np.stack(ang, 1)
+ang = np.asarray(dm.angles(m, degrees=True))
 print("ROW " + json.dumps(dict(
     how=how, n=n, seed=seed, n_points=m.n_points,
     count_error=(m.n_points - n) / n,
@@ -96,16 +90,10 @@ def table(doc: dict) -> str:
     return "\n".join(lines)
 
 
-def write_readme(doc: dict) -> None:
-    from diffmesh.io import write_text_atomic
+def write_readme(doc) -> None:
+    from _readme import replace_section
 
-    path = os.path.join(os.path.dirname(__file__), "README.md")
-    with open(path) as fh:
-        text = fh.read()
-    begin, end = "<!-- generate:begin -->", "<!-- generate:end -->"
-    head, rest = text.split(begin, 1)
-    _, tail = rest.split(end, 1)
-    write_text_atomic(path, f"{head}{begin}\n{table(doc)}\n{end}{tail}")
+    replace_section("generate", table(doc))
 
 
 def main():

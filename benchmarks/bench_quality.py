@@ -50,15 +50,8 @@ def issue_start(n, seed):
 
 
 def angles(mesh):
-    p, t = np.asarray(mesh.points), np.asarray(mesh.triangles)
-    out = []
-    for k in range(3):
-        a, b, c = p[t[:, k]], p[t[:, (k + 1) % 3]], p[t[:, (k + 2) % 3]]
-        u, v = b - a, c - a
-        out.append(
-            np.degrees(np.arctan2(np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]), (u * v).sum(1)))
-        )
-    return np.min(out, axis=0)
+    """Each triangle's smallest angle, degrees."""
+    return np.asarray(dm.angles(mesh, degrees=True)).min(axis=1)
 
 
 def table(doc):
@@ -80,16 +73,10 @@ def table(doc):
     return "\n".join(lines)
 
 
-def write_readme(doc):
-    from diffmesh.io import write_text_atomic
+def write_readme(doc) -> None:
+    from _readme import replace_section
 
-    path = os.path.join(os.path.dirname(__file__), "README.md")
-    with open(path) as fh:
-        text = fh.read()
-    begin, end = "<!-- quality:begin -->", "<!-- quality:end -->"
-    head, rest = text.split(begin, 1)
-    _, tail = rest.split(end, 1)
-    write_text_atomic(path, f"{head}{begin}\n{table(doc)}\n{end}{tail}")
+    replace_section("quality", table(doc))
 
 
 def main():

@@ -388,23 +388,14 @@ def main():
 
 
 def write_readme_section(tag, text, meta):
-    """Replace the lines between `<!-- {tag}:begin -->` and `<!-- {tag}:end -->` in
-    benchmarks/README.md with the new tables (written atomically)."""
-    from diffmesh.io import write_text_atomic
+    """Replace the `tag` section of benchmarks/README.md with the new tables."""
+    from _readme import replace_section
 
-    path = os.path.join(os.path.dirname(__file__), "README.md")
-    with open(path) as fh:
-        doc = fh.read()
-    begin, end = f"<!-- {tag}:begin -->", f"<!-- {tag}:end -->"
-    if begin not in doc or end not in doc:
-        raise SystemExit(f"benchmarks/README.md has no {begin} ... {end} markers")
-    head, rest = doc.split(begin, 1)
-    _, tail = rest.split(end, 1)
     stamp = (
         f"Measured {meta['date']}, {meta['cpus']} CPUs ({meta['machine']}), "
         f"Python {meta['python']}."
     )
-    write_text_atomic(path, f"{head}{begin}\n{stamp}\n\n{text}\n{end}{tail}")
+    replace_section(tag, f"{stamp}\n\n{text}")
 
 
 if __name__ == "__main__":

@@ -406,12 +406,10 @@ def optimize(
 def _lloyd_warm_start(mesh, energy, rho, domain, options, reorder):
     """`options.warm_start` Lloyd iterations for an ODT run, with its density and
     boundary rule: `(mesh, stage record)`."""
-    if isinstance(energy, str):
-        if energy != "odt":
-            raise OptionError("warm_start", "`warm_start` applies to the ODT energy only.")
-    elif getattr(energy, "fixed_point_method", None) != "odt-fixed-point":
+    own = default_method(energy) if isinstance(energy, str | AbstractEnergy) else None
+    if own != "odt-fixed-point":
         raise OptionError("warm_start", "`warm_start` applies to the ODT energy only.")
-    else:
+    if not isinstance(energy, str):
         rho = energy.rho
     fix = options.fix_boundary
     if fix is None:

@@ -36,7 +36,7 @@ from ._cvt import cvt_fan_energy, cvt_fan_terms, cvt_gradient, cvt_terms
 from ._odt import _uses_closed_form, odt_energy_of_triangles, odt_update
 
 
-def in_input_dtype(method):
+def energy_entry_point(method):
     """An energy's evaluation entry point: compiled (`eqx.filter_jit`; inside a caller's
     `jit` it is inlined), with the energy's floating-point parameters (density, $u$,
     domain) cast to the dtype of its first argument, points or a `Mesh`, so float32
@@ -202,17 +202,17 @@ class ODTEnergy(AbstractEnergy):
         """$u$ itself: the connectivity is the function-dependent $DT_u$."""
         return self.u
 
-    @in_input_dtype
+    @energy_entry_point
     def __call__(self, points, mesh):
         return odt_energy_of_triangles(points, mesh.triangles, self.u, self.rho, self.quad_degree)
 
-    @in_input_dtype
+    @energy_entry_point
     def update(self, mesh):
         rho = None if isinstance(self.rho, Uniform) else self.rho
         at_boundary = jnp.any(mesh.neighbors < 0, axis=1)
         return odt_update(mesh.points, mesh.triangles, self.u, rho, boundary_triangles=at_boundary)
 
-    @in_input_dtype
+    @energy_entry_point
     def value_grad_update(self, mesh, *, fixed_boundary=False, with_update=True):
         """The fused closed-form kernel (`internal.odt_closed_form_fused`: one pass, one
         scatter) for $u = \\|x\\|^2$ and uniform $\\rho$ when the boundary is fixed (its
@@ -353,7 +353,7 @@ class CVTEnergy(AbstractEnergy):
 
     # -- values --------------------------------------------------------------------------
 
-    @in_input_dtype
+    @energy_entry_point
     def terms(self, points, mesh: Mesh):
         """`(cells, mass, centroid, energy)` per site (see `cvt_terms`; `cells` is `None`
         unless the polygon algorithm is used)."""
@@ -375,7 +375,7 @@ class CVTEnergy(AbstractEnergy):
         )
         return None, mass, centroid, energy
 
-    @in_input_dtype
+    @energy_entry_point
     def __call__(self, points, mesh):
         points = jnp.asarray(points)
         if self.algorithm != "polygon" and self.edges is not None:
@@ -391,7 +391,7 @@ class CVTEnergy(AbstractEnergy):
         _, _, _, energy = self.terms(points, mesh)
         return jnp.sum(energy)
 
-    @in_input_dtype
+    @energy_entry_point
     def value_grad_update(self, mesh, *, fixed_boundary=False, with_update=True):
         """One fan (or polygon) evaluation gives the energy, the seed's gradient
         $2 m_i (p_i - c_i)$ and Lloyd's map $c_i$ together, when every site is free
@@ -402,7 +402,7 @@ class CVTEnergy(AbstractEnergy):
         g = cvt_gradient(mesh.points, mass, centroid)
         return jnp.sum(terms), g, centroid if with_update else None
 
-    @in_input_dtype
+    @energy_entry_point
     def cells(self, mesh: Mesh) -> VoronoiCells:
         """The (clipped) Voronoi cells of the mesh vertices, as polygons (for plotting and
         inspection; always by the polygon algorithm)."""
@@ -461,7 +461,7 @@ class CVTEnergy(AbstractEnergy):
                 f"more than clip_capacity={cap}; pass a larger `clip_capacity`."
             )
 
-    @in_input_dtype
+    @energy_entry_point
     def clipped_count(self, mesh: Mesh):
         """Number of triangles whose circumcenter lies outside $\\Omega$ (those the fan
         algorithm clips; compare with `clip_capacity`)."""
