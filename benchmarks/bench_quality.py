@@ -6,8 +6,12 @@ this process (one compilation per variant and size; wall time includes it) and r
 N_T Q_ODT, N E_CVT (cells clipped to the square), min angle, the number of triangles
 below 20 degrees and the iterations.
 
-Variants: the ODT fixed point (300 steps) against the same after a Lloyd warm start
-(`warm_start=250`, then 50 steps); ODT L-BFGS (200 steps).
+Variants (`VARIANTS`): every solver method with `optimize`'s defaults (robust methods,
+the boundary trace, the ODT warm start), against the old behaviour (no warm start,
+optimistix's minimisers, the sliding CVT boundary). Each row also gives the largest
+angle and the iterations (of the method, after any warm start) until both N_T Q <= 0.600
+(ODT) or N E <= 0.1650 (CVT) and a min angle >= 30 degrees held, from the history
+(`--variants` picks rows; at 1e5 the README table has the default rows only).
 
 Run:  python benchmarks/bench_quality.py --sizes 10000 --seeds 0 1
 Writes benchmarks/results/quality.json and the table in benchmarks/README.md.
@@ -28,15 +32,44 @@ import scipy.spatial
 import diffmesh as dm
 
 
+# name: (energy, method, options). "default" is `optimize`'s defaults (robust solver
+# methods, the boundary trace, the ODT warm start: 100 CVT L-BFGS iterations before the
+# 200 of the method); "old" is the behaviour before them.
 VARIANTS = {
-    "odt-fixed-point, 300 steps": ("odt", "odt-fixed-point", dict(max_steps=300)),
-    "odt-fixed-point, warm_start=250 + 50 steps": (
+    "odt-fixed-point, old (no warm start), 300 steps": (
         "odt",
         "odt-fixed-point",
-        dict(max_steps=50, warm_start=250),
+        dict(max_steps=300, warm_start=0, fix_boundary=True),
     ),
-    "lbfgs (odt), 200 steps": ("odt", "lbfgs", dict(max_steps=200)),
+    "odt-fixed-point, default (100 + 200 steps)": ("odt", "odt-fixed-point", dict()),
+    "lbfgs (odt), old (optimistix, no warm start), 200 steps": (
+        "odt",
+        "lbfgs",
+        dict(robust=False, warm_start=0, fix_boundary=True),
+    ),
+    "lbfgs (odt), default (100 + 200 steps)": ("odt", "lbfgs", dict()),
+    "nonlinear-cg (odt), default (100 + 200 steps)": ("odt", "nonlinear-cg", dict()),
+    "gradient-descent (odt), default (100 + 200 steps)": ("odt", "gradient-descent", dict()),
+    "cvt-lloyd, old (sliding boundary), 300 steps": (
+        "cvt",
+        "cvt-lloyd",
+        dict(max_steps=300, boundary="slide"),
+    ),
+    "cvt-lloyd, default, 300 steps": ("cvt", "cvt-lloyd", dict(max_steps=300)),
+    "lbfgs (cvt), old (optimistix, sliding), 300 steps": (
+        "cvt",
+        "lbfgs",
+        dict(max_steps=300, robust=False, boundary="slide"),
+    ),
+    "lbfgs (cvt), default, 300 steps": ("cvt", "lbfgs", dict(max_steps=300)),
+    "nonlinear-cg (cvt), default, 300 steps": ("cvt", "nonlinear-cg", dict(max_steps=300)),
 }
+DEFAULTS_1E5 = [
+    "odt-fixed-point, default (100 + 200 steps)",
+    "lbfgs (odt), default (100 + 200 steps)",
+    "cvt-lloyd, default, 300 steps",
+    "lbfgs (cvt), default, 300 steps",
+]
 
 
 def issue_start(n, seed):
@@ -54,21 +87,38 @@ def angles(mesh):
     return np.asarray(dm.angles(mesh, degrees=True)).min(axis=1)
 
 
+def first_at_quality(sol, mesh, energy):
+    """The first iteration of the method whose energy meets the quality target (N_T Q <=
+    0.600 for ODT, N E <= 0.1650 for CVT; the history is the energy per iteration) with a
+    min angle >= 30 degrees; None when never."""
+    h = sol.history
+    scale = mesh.n_triangles if energy == "odt" else mesh.n_points
+    target = 0.600 if energy == "odt" else 0.1650
+    ok = (scale * h["energy"] <= target) & (h["min_angle_deg"] >= 30.0)
+    hit = np.flatnonzero(ok)
+    return int(hit[0]) if hit.size else None
+
+
 def table(doc):
     meta = doc["meta"]
     lines = [
         f"Measured {meta['date']}, {meta['cpus']} CPUs ({meta['machine']}), "
         f"Python {meta['python']}; `{meta['command']}`.",
         "",
-        "| variant | N | seed | N_T·Q_ODT | N·E_CVT | min angle | triangles < 20° | "
-        "iterations | wall s (the first seed of a size includes compilation) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| variant | N | seed | N_T·Q_ODT | N·E_CVT | min / max angle | triangles < 20° | "
+        "iterations (+ warm start) | first at quality | wall s (the first seed of a size "
+        "includes compilation) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in doc["rows"]:
+        warm = r.get("warm_start_steps", 0)
+        first = r.get("first_at_quality")
         lines.append(
             f"| {r['variant']} | {r['n']} | {r['seed']} | {r['NTQ_odt']:.4f} | "
-            f"{r['NE_cvt']:.5f} | {r['min_angle_deg']:.1f}° | {r['below_20']} | "
-            f"{r['iterations']} | {r['wall_s']:.1f} |"
+            f"{r['NE_cvt']:.5f} | {r['min_angle_deg']:.1f}° / "
+            f"{r.get('max_angle_deg', float('nan')):.1f}° | {r['below_20']} | "
+            f"{r['iterations']}{f' (+ {warm})' if warm else ''} | "
+            f"{'never' if first is None else first} | {r['wall_s']:.1f} |"
         )
     return "\n".join(lines)
 
@@ -97,7 +147,10 @@ def main():
     for n in args.sizes:
         for seed in args.seeds:
             start = issue_start(n, seed)
-            for name in args.variants:
+            names = args.variants
+            if n >= 100_000 and args.variants == list(VARIANTS):
+                names = DEFAULTS_1E5
+            for name in names:
                 energy, method, kw = VARIANTS[name]
                 t = time.perf_counter()
                 sol = dm.optimize(start, energy, method, domain=sq, **kw)
@@ -112,6 +165,9 @@ def main():
                         NTQ_odt=m.n_triangles * float(dm.ODTEnergy()(m.points, m)),
                         NE_cvt=m.n_points * float(dm.CVTEnergy(domain=sq)(m.points, m)),
                         min_angle_deg=float(ang.min()),
+                        max_angle_deg=float(np.asarray(dm.angles(m, degrees=True)).max()),
+                        warm_start_steps=sum(st["n_steps"] for st in (sol.stages or ())[:-1]),
+                        first_at_quality=first_at_quality(sol, m, energy),
                         below_20=int((ang < 20).sum()),
                         iterations=sol.n_steps,
                         result=sol.result_name,

@@ -17,6 +17,7 @@ from . import internal as internal, io as io
 from ._boundary import (
     constrain_displacement as constrain_displacement,
     project_points as project_points,
+    trace_targets as trace_targets,
 )
 from ._delaunay import delaunay as delaunay
 from ._density import (

@@ -90,12 +90,86 @@ def feasible_steps(points, triangles, d) -> Float[Array, " n_triangles"]:
     return jnp.min(roots, axis=-1)
 
 
-def local_spacing(mesh: Mesh) -> Float[Array, " n_points"]:
-    """Shortest incident edge length of every vertex."""
+def local_spacing(mesh: Mesh, *, longest: bool = False) -> Float[Array, " n_points"]:
+    """Shortest (or, with `longest`, longest) incident edge length of every vertex."""
     p = mesh.points[mesh.triangles]
     ell = jnp.linalg.norm(jnp.roll(p, -1, axis=1) - p, axis=-1)  # edge (k, k+1)
     ends = jnp.stack([mesh.triangles, jnp.roll(mesh.triangles, -1, axis=1)], axis=-1)
     n = mesh.points.shape[0]
+    if longest:
+        out = (
+            jnp.zeros(n, dtype=mesh.points.dtype).at[ends[..., 0].reshape(-1)].max(ell.reshape(-1))
+        )
+        return out.at[ends[..., 1].reshape(-1)].max(ell.reshape(-1))
     big = jnp.full(n, jnp.inf, dtype=mesh.points.dtype)
     out = big.at[ends[..., 0].reshape(-1)].min(ell.reshape(-1))
     return out.at[ends[..., 1].reshape(-1)].min(ell.reshape(-1))
+
+
+TRACE_SAMPLES = 257
+"""Samples per segment of the trace density's cumulative integral (`trace_targets`)."""
+
+
+def trace_targets(mesh: Mesh, rho=None, *, exponent: float = 0.25) -> Float[Array, "n_points 2"]:
+    """Where the 1-D model of the boundary trace puts each sliding vertex: on every
+    segment, its $k$ sliding vertices (in their order along it) at the points that split
+    $\\int_0^1 \\rho(a + \\tau (b - a))^{\\beta} d\\tau$ into $k + 1$ equal parts; other
+    vertices where they are.
+
+    Why this model: in 2-D both energies' optimal vertex density is $\\propto
+    \\rho^{1/2}$ (CVT: Gersho's conjecture, ``000_6d9cd82716772d5f.txt`` "Centroidal
+    Voronoi tessellation"; ODT: ``002_37b963742fc69a97.txt`` §4, the mesh quasi-uniform
+    in the metric $\\rho^{1/2} I$ for $u = \\|x\\|^2$), so the spacing is $h \\propto
+    \\rho^{-1/4}$, and boundary vertices spaced like the interior have linear density
+    $\\propto \\rho^{\\beta}$, $\\beta = 1/4$. (The 1-D CVT of the trace with density
+    $\\rho^{3/4}$ has this point density asymptotically.) The model does not see the
+    interior, so it cannot be pulled into the gaps that an interior vertex opens next to
+    a sliding boundary (measured: Lloyd with sliding vertices, N = 1e4, min angle 14 degrees
+    in such a gap; benchmarks/README.md).
+
+    **Arguments:** `mesh`; `rho` a density (`None`: uniform; as for the energies);
+    `exponent` $\\beta$.
+
+    **Returns:** `(n_points, 2)` target positions (exactly on the segment line).
+    """
+    from ._density import as_density  # noqa: PLC0415 (the densities import the mesh)
+
+    rho = as_density(rho)
+    p = mesh.points
+    seg = mesh.segments.astype(p.dtype)
+    n_seg = seg.shape[0]
+    if n_seg == 0:
+        return p
+    a, b = seg[:, 0], seg[:, 1]
+    tau = jnp.linspace(0.0, 1.0, TRACE_SAMPLES, dtype=p.dtype)
+    x = a[:, None, :] + tau[None, :, None] * (b - a)[:, None, :]
+    w = jnp.maximum(jnp.asarray(rho(x), p.dtype), 0.0) ** exponent
+    cum = jnp.cumsum(0.5 * (w[:, 1:] + w[:, :-1]), axis=1)
+    cdf = jnp.concatenate([jnp.zeros((n_seg, 1), p.dtype), cum], axis=1)
+    cdf = cdf / jnp.maximum(cdf[:, -1:], jnp.finfo(p.dtype).tiny)
+    sliding = mesh.vertex_kind == VertexKind.SLIDING
+    s = jnp.where(sliding, mesh.vertex_segment, 0)
+    ab = b[s] - a[s]
+    arc = jnp.sum((p - a[s]) * ab, axis=-1) / jnp.sum(ab * ab, axis=-1)
+    # order along each segment; non-sliding vertices sort last
+    key = jnp.where(sliding, 2.0 * s.astype(p.dtype) + jnp.clip(arc, 0.0, 1.0), 2.0 * n_seg + 1.0)
+    order = jnp.argsort(key)
+    position = (
+        jnp.zeros(p.shape[0], jnp.int32).at[order].set(jnp.arange(p.shape[0], dtype=jnp.int32))
+    )
+    count = jnp.zeros(n_seg, jnp.int32).at[s].add(sliding.astype(jnp.int32))
+    first = jnp.cumsum(count) - count
+    rank = position - first[s]
+    frac = (rank + 1).astype(p.dtype) / (count[s] + 1).astype(p.dtype)
+    # invert each segment's CDF: one monotone table, segment j's values shifted by j
+    table = (cdf + jnp.arange(n_seg, dtype=p.dtype)[:, None]).reshape(-1)
+    q = s.astype(p.dtype) + frac
+    hi = jnp.clip(jnp.searchsorted(table, q, side="left"), 1, table.shape[0] - 1)
+    lo = hi - 1
+    t_lo, t_hi = table[lo], table[hi]
+    gap = jnp.where(t_hi > t_lo, t_hi - t_lo, 1.0)
+    z = jnp.clip((q - t_lo) / gap, 0.0, 1.0)
+    grid = jnp.tile(tau, n_seg)
+    t = grid[lo] + z * (grid[hi] - grid[lo])
+    target = a[s] + t[:, None] * ab
+    return jnp.where(sliding[:, None], target, p)

@@ -182,6 +182,8 @@ def generate_mesh(
             # (SolverOptions.warm_start), the ODT method for the last fifth
             extra["warm_start"] = steps - max(1, steps // 5)
             steps = max(1, steps // 5)
+        if level > 0 and "warm_start" not in options:
+            extra["warm_start"] = 0  # a refined optimised mesh needs no CVT warm start
         sol = optimize(mesh, energy, method, max_steps=steps, **{**kw, **extra})
         compile_s += sol.compile_time_s or 0.0
         records.append(

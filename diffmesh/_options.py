@@ -16,6 +16,8 @@ SOLVER_METHODS = ("lbfgs", "bfgs", "nonlinear-cg", "gradient-descent")
 METHODS = FIXED_POINT_METHODS + SOLVER_METHODS
 FLIP_SCHEDULES = ("every", "interval", "violation", "never")
 MEMORY = ("keep", "reset")
+WARM_START_METHODS = ("cvt-lloyd", "lbfgs")
+BOUNDARY_RULES = ("trace", "slide", "fixed")
 
 
 class OptionError(ValueError):
@@ -48,9 +50,18 @@ class SolverOptions:
       every `flip_every`-th (`"interval"`), when an edge is illegal (`"violation"`), or
       `"never"` (not for CVT, whose cells are the Delaunay dual).
     - `flip_every`: the interval of `flip="interval"`.
-    - `fix_boundary`: keep boundary vertices where they are (`None`: `True` for ODT, whose
-      energy with sliding vertices is lowered by flattening boundary triangles; `False`
-      for CVT).
+    - `boundary`: how boundary vertices move (corners never do):
+      `"trace"` (the default): along their segments to where the 1-D model of the
+      boundary trace puts them (`trace_targets`: spacing $\\propto \\rho^{-1/4}$, like
+      the interior's), then held there while the energy is minimised; `"slide"`: along
+      their segments by the energy's own (tangential) gradient; `"fixed"`: not at all.
+      Measured at N = 1e4 (benchmarks/README.md): with `"slide"` CVT's boundary triangles
+      end at 14-15 degrees, in gaps that an interior vertex opens next to the boundary,
+      with no gain in energy over holding them; ODT's energy with sliding vertices is
+      lowered by flattening boundary triangles.
+    - `fix_boundary`: the former switch, still accepted: `True` is `boundary="fixed"`,
+      `False` is `"slide"` (`None`: not given). Giving both with different meanings
+      is an error.
     - `memory`: quasi-Newton curvature pairs after a flip: `"keep"` (valid, the objective
       is continuous across flips) or `"reset"` (re-initialise after every flipping pass).
     - `safety`: the fraction of the largest non-inverting step a fixed-point step takes.
@@ -64,17 +75,30 @@ class SolverOptions:
     - `fast`: use the energy's `value_grad_update` (fused kernels where it has them);
       `False` uses autodiff and `update` everywhere (the reference they are tested
       against).
-    - `warm_start`: for the ODT energy, this many Lloyd (CVT) iterations first, with the
-      same density and boundary rule, then the method (0: none). From random starts the
-      ODT fixed point stalls in poor local minima: N_T Q 0.620-0.622 after 300
-      iterations at N = 1e4 and 1e5 (two seeds each), against 0.588-0.589 for
-      `warm_start=250` plus 50 iterations (benchmarks/results/quality.json).
+    - `warm_start`: for the ODT energy, this many CVT iterations first (by
+      `warm_start_method`), with the same density and boundary rule, then the method for
+      `max_steps` (0: none). `None` (the default): for the isotropic ODT energy
+      ($u = \\|x\\|^2$) `min(100, max_steps // 2)` iterations (so the default 200 steps
+      run 300 in all), otherwise none. From random starts the ODT fixed point stalls in poor local
+      minima: N_T Q 0.620-0.622 after 300 iterations at N = 1e4 and 1e5 (two seeds
+      each); after 100 iterations of CVT L-BFGS it reaches 0.586 in 50 more
+      (benchmarks/results/quality.json). CVT and isotropic ODT share the optimal
+      (equilateral) structure; an anisotropic $u$ does not, so it gets no warm start by
+      default.
+    - `warm_start_method`: `"lbfgs"` (robust CVT L-BFGS, the default) or `"cvt-lloyd"`.
+    - `robust`: `"lbfgs"`, `"nonlinear-cg"` and `"gradient-descent"` run as
+      `Safeguarded` methods (`_safeguarded.py`): preconditioned by the energy's diagonal
+      (the first step is the fixed point's), with the fixed points' validity-keeping
+      local line search. `False`: optimistix's minimisers as they are (global Armijo or
+      Wolfe search, $H_0 = \\gamma I$), which from random starts leave 0-degree
+      triangles. `"bfgs"` is always optimistix's (dense, for small meshes).
     """
 
     max_steps: int = 200
     flip: str = "every"
     flip_every: int = 1
     fix_boundary: bool | None = None
+    boundary: str | None = None
     memory: str = "keep"
     safety: float = 0.9
     rtol: float = 1e-10
@@ -84,7 +108,9 @@ class SolverOptions:
     max_degree: int = 16
     capacity: int | None = None
     fast: bool = True
-    warm_start: int = 0
+    warm_start: int | None = None
+    warm_start_method: str = "lbfgs"
+    robust: bool = True
 
     def __post_init__(self):
         _positive_int("max_steps", self.max_steps)
@@ -94,6 +120,18 @@ class SolverOptions:
             raise OptionError(
                 "fix_boundary",
                 f"`fix_boundary` must be True, False or None, got {self.fix_boundary!r}.",
+            )
+        if self.boundary is not None:
+            _choice("boundary", self.boundary, BOUNDARY_RULES)
+        if (
+            self.boundary is not None
+            and self.fix_boundary is not None
+            and self.boundary != ("fixed" if self.fix_boundary else "slide")
+        ):
+            raise OptionError(
+                "boundary",
+                f"`boundary={self.boundary!r}` contradicts `fix_boundary={self.fix_boundary}`; "
+                "give one of them.",
             )
         _choice("memory", self.memory, MEMORY)
         if not isinstance(self.safety, int | float) or not 0 < self.safety < 1:
@@ -115,7 +153,21 @@ class SolverOptions:
             _positive_int("capacity", self.capacity)
         if not isinstance(self.fast, bool):
             raise OptionError("fast", f"`fast` must be True or False, got {self.fast!r}.")
-        _positive_int("warm_start", self.warm_start, 0)
+        if self.warm_start is not None:
+            _positive_int("warm_start", self.warm_start, 0)
+        _choice("warm_start_method", self.warm_start_method, WARM_START_METHODS)
+        if not isinstance(self.robust, bool):
+            raise OptionError("robust", f"`robust` must be True or False, got {self.robust!r}.")
+
+    @property
+    def boundary_rule(self) -> str:
+        """The boundary rule in effect: `boundary`, else the one `fix_boundary` names,
+        else `"trace"`."""
+        if self.boundary is not None:
+            return self.boundary
+        if self.fix_boundary is not None:
+            return "fixed" if self.fix_boundary else "slide"
+        return "trace"
 
     @classmethod
     def from_kwargs(cls, **kwargs) -> SolverOptions:

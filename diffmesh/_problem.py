@@ -22,7 +22,11 @@ from ._metrics import count_inverted
 
 class Problem(eqx.Module):
     """An energy with the rules the loop keeps: which vertices move (`fix_boundary`),
-    when the mesh is flipped to $DT_u$ (`flip`, `flip_every`), and the objective scale."""
+    when the mesh is flipped to $DT_u$ (`flip`, `flip_every`), and the objective scale.
+
+    `trace`: the sliding vertices are placed by the 1-D model of the boundary trace
+    (`trace_targets`, between the method's steps) and held there by the method
+    (`fix_boundary` is then true)."""
 
     energy: AbstractEnergy
     lift: AbstractConvexFunction
@@ -33,6 +37,7 @@ class Problem(eqx.Module):
     flip_every: int = eqx.field(static=True)
     capacity: int = eqx.field(static=True)
     fast: bool = eqx.field(static=True)
+    trace: bool = eqx.field(static=True, default=False)
 
     def evaluate(self, mesh: Mesh, with_update: bool):
         """`(energy, projected gradient, fixed-point direction or None)` at the mesh's

@@ -18,8 +18,9 @@ from omegaconf import DictConfig, OmegaConf
 from ._config import build_convex, build_density, build_domain, solver_options
 from ._initial import initial_mesh
 from ._metrics import mesh_quality
+from ._options import SolverOptions
 from ._solution import HISTORY_KEYS, Result, Solution
-from ._solve import default_method, drive, make_optimizer
+from ._solve import default_method, drive, make_optimizer, warm_start, with_stages
 from .io import write_mesh, write_text_atomic
 
 
@@ -107,7 +108,17 @@ def optimize(
     **Returns:** `(solution, interrupted)`; an interrupted solution's `result` is the
     loop's provisional code (`MAX_STEPS_REACHED`).
     """
+    if options is None:
+        options = SolverOptions()
+    # the warm start (SolverOptions.warm_start) runs first, without progress or stop:
+    # it is at most 100 iterations
+    mesh, options, stages = warm_start(mesh, energy, rho, u, domain, options)
     opt = make_optimizer(mesh, energy, method, rho=rho, u=u, domain=domain, options=options)
+    sol, interrupted = _drive_with_progress(opt, mesh, chunk, progress, stop)
+    return with_stages(sol, stages, opt.method_name), interrupted
+
+
+def _drive_with_progress(opt, mesh, chunk, progress, stop):
     max_steps = opt.max_steps
 
     def tell(phase, carry):

@@ -15,6 +15,32 @@ from ._boundary import feasible_steps, max_feasible_step
 from ._dtype import rounding_floor
 
 
+def hold_blocking(p, tri, d, safety, fraction, max_rounds: int = 16):
+    """`(d with held vertices zeroed, largest feasible step of it)`: the vertices of
+    every triangle that would invert before `fraction` of the step (times `safety`) are
+    held. Repeated, because holding a vertex changes the relative motion of its
+    neighbours' triangles (measured: a graded start with a vertex 1e-8 from the
+    boundary stalled the ODT fixed point after one round); the held set only grows, and
+    a triangle with all its vertices held cannot block."""
+    n = p.shape[0]
+
+    def blocking(dw):
+        return safety * feasible_steps(p, tri, dw) < fraction
+
+    def cond(c):
+        it, _, dw = c
+        return (it < max_rounds) & jnp.any(blocking(dw))
+
+    def body(c):
+        it, held, dw = c
+        hit = jnp.where(blocking(dw)[:, None], tri, n).reshape(-1)
+        held = held.at[hit].set(True, mode="drop")
+        return it + 1, held, jnp.where(held[:, None], 0.0, d)
+
+    _, _, d = jax.lax.while_loop(cond, body, (0, jnp.zeros(n, dtype=bool), d))
+    return d, max_feasible_step(p, tri, d)
+
+
 class StepResult(eqx.Module):
     """One accepted (or rejected) step: the new mesh and what the loop records."""
 
@@ -53,16 +79,7 @@ class FeasibleBacktracking(eqx.Module):
         p, tri = mesh.points, mesh.triangles
         # One vertex heading into a degenerate triangle must not stall all the others:
         # vertices of triangles that would block a step of 1/2 wait this iteration.
-        roots = feasible_steps(p, tri, d)
-        blocking = self.safety * roots < 0.5
-
-        def wait(_):
-            hit = jnp.where(blocking[:, None], tri, p.shape[0]).reshape(-1)
-            held = jnp.zeros(p.shape[0], dtype=bool).at[hit].set(True, mode="drop")
-            dw = jnp.where(held[:, None], 0.0, d)
-            return dw, max_feasible_step(p, tri, dw)
-
-        d, amax = jax.lax.cond(jnp.any(blocking), wait, lambda _: (d, jnp.min(roots)), None)
+        d, amax = hold_blocking(p, tri, d, self.safety, 0.5)
         alpha = jnp.minimum(1.0, self.safety * amax)
         # rounding: equal energies are not an increase (1e-14 in float64; 32 ulps in
         # float32, whose sums of 1e5 terms round at that level)

@@ -29,13 +29,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._boundary import local_spacing, trace_targets
 from ._domain import Polygon
 from ._dtype import rounding_floor
 from ._energy._base import AbstractEnergy, CVTEnergy, ODTEnergy
 from ._fast import loop_metrics
 from ._flip import DEFAULT_RTOL, default_capacity
+from ._functions import SquaredNorm
 from ._geometry import signed_areas
-from ._mesh import Mesh, restore_order, spatial_order
+from ._mesh import Mesh, VertexKind, restore_order, spatial_order
 from ._methods import AbstractMethod, FixedPoint, Minimiser, make_minimiser
 from ._options import (
     FIXED_POINT_METHODS,
@@ -46,7 +48,8 @@ from ._options import (
     SolverOptions,
 )
 from ._problem import Problem
-from ._search import FeasibleBacktracking
+from ._safeguarded import RULES as SAFEGUARDED_RULES, Safeguarded
+from ._search import FeasibleBacktracking, hold_blocking
 from ._solution import HISTORY_KEYS, Result, Solution
 
 
@@ -77,6 +80,12 @@ class LoopState(eqx.Module):
     energy: jax.Array
     stuck: jax.Array
     history: dict
+    targets: jax.Array | None = None
+
+
+_PLACE_SAFETY = 0.9
+_PLACE_REACH = 1.0 / 3.0
+"""The fraction of the largest non-inverting move a boundary placement takes."""
 
 
 def _record(history: dict, k, values: dict) -> dict:
@@ -120,6 +129,9 @@ class Optimizer(eqx.Module):
             0,
             dict(energy=e, grad_norm=jnp.max(jnp.abs(g)), min_angle_deg=ang, n_inverted=n_inv),
         )
+        targets = None
+        if self.problem.trace:
+            targets = trace_targets(mesh, self.problem.energy.rho)
         return LoopState(
             mesh=mesh,
             method_state=self.method.init(self.problem, mesh, evaluation),
@@ -129,13 +141,52 @@ class Optimizer(eqx.Module):
             energy=e,
             stuck=jnp.int32(0),
             history=hist,
+            targets=targets,
         )
 
+    def _place_boundary(self, c: LoopState) -> tuple[LoopState, jax.Array]:
+        """Move the sliding vertices towards their trace targets (`trace_targets`) as far
+        as every triangle stays valid, flip, and restart the method there: `(carry,
+        n_flips)`. Sliding vertices of a triangle that would invert before the target
+        wait (the method moves the interior vertex in the way); nothing happens (and
+        the method's memory is kept) when no vertex can move."""
+        mesh = c.mesh
+        p, tri = mesh.points, mesh.triangles
+        sliding = (mesh.vertex_kind == VertexKind.SLIDING)[:, None]
+        d = jnp.where(sliding, c.targets - p, 0.0)
+        # at most a third of the longest incident edge per iteration (the shortest would
+        # freeze a tight cluster of boundary vertices), with flips in between: a
+        # far target is reached through many small, valid moves (the connectivity along
+        # the way changes), not blocked by the first triangle it would invert
+        dn = jnp.linalg.norm(d, axis=-1)
+        limit = _PLACE_REACH * local_spacing(mesh, longest=True)
+        reach = dn <= limit
+        d = d * jnp.minimum(1.0, limit / jnp.where(dn > 0, dn, 1.0))[:, None]
+        d, amax = hold_blocking(p, tri, d, _PLACE_SAFETY, 1.0)
+        alpha = jnp.minimum(1.0, _PLACE_SAFETY * amax)
+        tol = 1e-10 * jnp.sqrt(jnp.asarray(self.problem.scale, p.dtype))
+        movable = alpha * jnp.max(jnp.abs(d)) > tol
+
+        def place(c):
+            # a full step lands exactly on the target (on the segment line)
+            full = (alpha >= 1.0) & reach[:, None] & (jnp.abs(d) > 0)
+            q = jnp.where(full, c.targets, p + alpha * d)
+            m, n_flips = self.problem.flip_if_due(mesh.with_points(q), c.k)
+            evaluation = self.problem.evaluate(m, with_update=self.method.needs_update)
+            state = self.method.init(self.problem, m, evaluation)
+            return dataclasses.replace(c, mesh=m, method_state=state, energy=evaluation[0]), n_flips
+
+        return jax.lax.cond(movable, place, lambda c: (c, jnp.int32(0)), c)
+
     def step(self, c: LoopState) -> LoopState:
-        """One iteration: the method's step, then the metrics, termination and history."""
+        """One iteration: the boundary placement (`Problem.trace`), the method's step,
+        then the metrics, termination and history."""
         old = c.mesh.points
+        placed = jnp.int32(0)
+        if self.problem.trace:
+            c, placed = self._place_boundary(c)
         s = self.method.step(self.problem, c.mesh, c.method_state, c.energy, c.k)
-        mesh, e, n_flips, alpha = s.mesh, s.energy, s.n_flips, s.alpha
+        mesh, e, n_flips, alpha = s.mesh, s.energy, s.n_flips + placed, s.alpha
         gn = jnp.max(jnp.abs(s.gradient))
         disp = jnp.linalg.norm(mesh.points - old, axis=-1)
         ang, n_inv, max_disp = loop_metrics(mesh.points, mesh.triangles, disp)
@@ -192,6 +243,7 @@ class Optimizer(eqx.Module):
             energy=jnp.where(finite, e, c.energy),
             stuck=stuck,
             history=hist,
+            targets=c.targets,
         )
 
     def run(self, state: LoopState, stop_at) -> LoopState:
@@ -285,14 +337,7 @@ def make_optimizer(
             "`flip` 'never' cannot be used with the CVT energy: its cells are the dual of "
             "the Delaunay triangulation, so the mesh must be flipped to Delaunay."
         )
-    fix_boundary = options.fix_boundary
-    if fix_boundary is None:
-        # ODT: boundary vertices stay put by default. The ODT energy with sliding boundary
-        # vertices is lowered by flattening boundary triangles (their interpolation error
-        # vanishes): measured at N = 1e4, L-BFGS ends with a min angle of 2e-5 degrees and
-        # the fixed point with 9.5 degrees, against 22 and 24 degrees with the boundary
-        # fixed (benchmarks/README.md). iFEM's ODT smoother fixes boundary nodes too.
-        fix_boundary = energy.fixes_boundary_by_default
+    rule = options.boundary_rule
     if domain is not None:
         # re-tag against the domain: raises when the mesh does not match it
         Mesh.from_arrays(np.asarray(mesh.points), np.asarray(mesh.triangles), domain=domain)
@@ -305,7 +350,8 @@ def make_optimizer(
             2.0 * jnp.sum(jnp.abs(signed_areas(mesh.points, mesh.triangles))) / mesh.n_points
         ),
         flip_rtol=DEFAULT_RTOL,
-        fix_boundary=fix_boundary,
+        fix_boundary=rule != "slide",
+        trace=rule == "trace",
         flip=options.flip,
         flip_every=options.flip_every,
         capacity=(
@@ -315,6 +361,12 @@ def make_optimizer(
     )
     if method in FIXED_POINT_METHODS:
         algorithm = FixedPoint(FeasibleBacktracking(safety=options.safety))
+    elif options.robust and method in SAFEGUARDED_RULES:
+        algorithm = Safeguarded(
+            FeasibleBacktracking(safety=options.safety),
+            rule=method,
+            reset_on_flip=options.memory == "reset",
+        )
     else:
         algorithm = Minimiser(make_minimiser(method), memory=options.memory)
     return Optimizer(
@@ -366,8 +418,11 @@ def optimize(
       whose values do not depend on the numbering (`energy.order_invariant`: ODT, CVT);
       off for others, which may hold per-vertex data.
     - `options` (a `SolverOptions`), or its fields as keywords: `max_steps`, `flip`,
-      `flip_every`, `fix_boundary`, `memory`, `safety`, `rtol`, `gtol`, `xtol`,
-      `quad_degree`, `max_degree`, `capacity`, `fast` (see `SolverOptions`).
+      `flip_every`, `boundary`, `fix_boundary`, `memory`, `safety`, `rtol`, `gtol`,
+      `xtol`, `quad_degree`, `max_degree`, `capacity`, `fast`, `warm_start`,
+      `warm_start_method`, `robust` (see `SolverOptions`). The defaults are the robust
+      ones: safeguarded solver methods, the boundary trace, and for isotropic ODT a CVT
+      warm start (recorded in `Solution.stages`).
 
     **Returns:** a `Solution`.
     """
@@ -375,9 +430,8 @@ def optimize(
         options = SolverOptions.from_kwargs(**kwargs)
         kwargs = {}
     stages = None
-    if isinstance(options, SolverOptions) and options.warm_start > 0:
-        mesh, warm = _lloyd_warm_start(mesh, energy, rho, domain, options, reorder)
-        stages = (warm,)
+    if isinstance(options, SolverOptions):
+        mesh, options, stages = warm_start(mesh, energy, rho, u, domain, options, reorder)
     opt = make_optimizer(
         mesh, energy, method, rho=rho, u=u, domain=domain, options=options, **kwargs
     )
@@ -389,9 +443,15 @@ def optimize(
         stop=stop,
         on_chunk=None if progress is None else lambda c: progress(int(c.k), float(c.energy)),
     )[0]
+    return with_stages(sol, stages, opt.method_name)
+
+
+def with_stages(sol: Solution, stages, method_name: str) -> Solution:
+    """`sol` with the warm start's record in front (`Solution.stages`) and its times
+    added; `sol` itself when there was none."""
     if stages is None:
         return sol
-    main = dict(stage=opt.method_name, n_steps=sol.n_steps, result=sol.result_name)
+    main = dict(stage=method_name, n_steps=sol.n_steps, result=sol.result_name)
     return Solution(
         mesh=sol.mesh,
         result=sol.result,
@@ -403,6 +463,32 @@ def optimize(
     )
 
 
+def warm_start(mesh, energy, rho, u, domain, options: SolverOptions, reorder=None):
+    """Run the warm start that `options` asks for (`SolverOptions.warm_start`):
+    `(mesh after it, options for the method with warm_start resolved, stage records or
+    None)`."""
+    options = _resolve_warm_start(options, energy, u)
+    if options.warm_start == 0:
+        return mesh, options, None
+    mesh, record = _lloyd_warm_start(mesh, energy, rho, domain, options, reorder)
+    return mesh, options, (record,)
+
+
+def _resolve_warm_start(options: SolverOptions, energy, u) -> SolverOptions:
+    """`options` with `warm_start` an integer: `None` is `min(100, max_steps // 2)` for
+    the isotropic ODT energy (before the method's `max_steps`), and 0 otherwise."""
+    if options.warm_start is not None:
+        return options
+    if isinstance(energy, str):
+        isotropic = energy == "odt" and (u is None or isinstance(u, SquaredNorm))
+    else:
+        isotropic = isinstance(energy, ODTEnergy) and isinstance(energy.u, SquaredNorm)
+    # flip="never" keeps the ODT mesh's connectivity; CVT needs the Delaunay one
+    auto = isotropic and options.flip != "never"
+    warm = min(100, options.max_steps // 2) if auto else 0
+    return dataclasses.replace(options, warm_start=warm)
+
+
 def _lloyd_warm_start(mesh, energy, rho, domain, options, reorder):
     """`options.warm_start` Lloyd iterations for an ODT run, with its density and
     boundary rule: `(mesh, stage record)`."""
@@ -411,16 +497,12 @@ def _lloyd_warm_start(mesh, energy, rho, domain, options, reorder):
         raise OptionError("warm_start", "`warm_start` applies to the ODT energy only.")
     if not isinstance(energy, str):
         rho = energy.rho
-    fix = options.fix_boundary
-    if fix is None:
-        fix = ODTEnergy.fixes_boundary_by_default
-    lloyd = dataclasses.replace(
-        options, max_steps=options.warm_start, warm_start=0, fix_boundary=fix
-    )
+    lloyd = dataclasses.replace(options, max_steps=options.warm_start, warm_start=0)
     cvt = _energy_by_name("cvt", rho, None, domain, lloyd)
-    sol = optimize(mesh, cvt, "cvt-lloyd", domain=domain, reorder=reorder, options=lloyd)
+    how = options.warm_start_method
+    sol = optimize(mesh, cvt, how, domain=domain, reorder=reorder, options=lloyd)
     record = dict(
-        stage="cvt-lloyd warm start",
+        stage=f"{how} (cvt) warm start",
         n_steps=sol.n_steps,
         result=sol.result_name,
         wall_time_s=sol.wall_time_s,

@@ -44,6 +44,7 @@ from ._options import (
     OptionError as OptionError,
 )
 from ._problem import Problem as Problem
+from ._safeguarded import Safeguarded as Safeguarded, diagonal_inverse as diagonal_inverse
 from ._search import FeasibleBacktracking as FeasibleBacktracking, StepResult as StepResult
 from ._solve import LoopState as LoopState
 from ._voronoi import (

@@ -304,13 +304,15 @@ def test_cvt_with_interior_sites_only_in_convex_domain():
     assert rel_err(g_auto, energy.gradient(mesh)) <= 1e-10
 
 
-def test_cvt_check_grads():
+@pytest.mark.parametrize("order", [1, pytest.param(2, marks=pytest.mark.slow)])
+def test_cvt_check_grads(order):
+    # CI: first derivatives (forward and reverse); the second order takes a minute
     mesh = square_mesh(40, 3, kind="jittered")
     energy = dm.CVTEnergy(rho=BUMP, domain=dm.unit_square(), quad_degree=6, algorithm="polygon")
     check_grads(
         lambda p: energy(p, mesh),
         (mesh.points,),
-        order=2,
+        order=order,
         modes=("fwd", "rev"),
         eps=1e-6,
         rtol=1e-4,

@@ -99,7 +99,10 @@ def test_loop_state_is_typed_and_solve_returns_a_solution(mesh):
     state = eqx.filter_jit(opt.init)(mesh)
     assert isinstance(state, dm.internal.LoopState)
     assert isinstance(opt.method, dm.internal.FixedPoint)
-    assert isinstance(dm.make_optimizer(mesh, "odt", "lbfgs").method, dm.internal.Minimiser)
+    # the robust L-BFGS by default; optimistix's own with robust=False
+    assert isinstance(dm.make_optimizer(mesh, "odt", "lbfgs").method, dm.internal.Safeguarded)
+    plain = dm.make_optimizer(mesh, "odt", "lbfgs", robust=False)
+    assert isinstance(plain.method, dm.internal.Minimiser)
     sol = eqx.filter_jit(opt.solve)(mesh)
     assert isinstance(sol, dm.Solution) and int(sol.n_steps) == 4
     assert sol.history["energy"].shape == (5,)
@@ -107,9 +110,9 @@ def test_loop_state_is_typed_and_solve_returns_a_solution(mesh):
 
 
 def test_options_object_serves_optimize_and_refuses_bad_values(mesh):
-    opts = dm.SolverOptions(max_steps=5, rtol=0.0, gtol=1e-300)
+    opts = dm.SolverOptions(max_steps=5, rtol=0.0, gtol=1e-300, warm_start=0)
     a = dm.optimize(mesh, "odt", options=opts, reorder=False)
-    b = dm.optimize(mesh, "odt", max_steps=5, rtol=0.0, gtol=1e-300, reorder=False)
+    b = dm.optimize(mesh, "odt", max_steps=5, rtol=0.0, gtol=1e-300, reorder=False, warm_start=0)
     assert a.n_steps == b.n_steps == 5
     assert np.array_equal(np.asarray(a.mesh.points), np.asarray(b.mesh.points))
     with pytest.raises(ValueError, match="safety"):

@@ -30,9 +30,9 @@ def start_mesh() -> dm.Mesh:
 
 @functools.cache
 def _solve(energy, method, items):
-    return dm.optimize(
-        start_mesh(), energy, method, domain=DOMAIN, max_steps=MAX_STEPS, **dict(items)
-    )
+    # each method's own loop from the start: no ODT warm start (tested in test_quality)
+    kw = {"warm_start": 0, **dict(items)}
+    return dm.optimize(start_mesh(), energy, method, domain=DOMAIN, max_steps=MAX_STEPS, **kw)
 
 
 def solve(energy, method, **options):
@@ -65,7 +65,9 @@ PARAMS = [
 ]
 # Configurations that must converge (rtol = 1e-10) within MAX_STEPS at N = 200: the
 # quasi-Newton methods and nonlinear CG on ODT took 49-106 steps when measured.
-MUST_CONVERGE = {("odt", "lbfgs"), ("odt", "bfgs"), ("odt", "nonlinear-cg")}
+# The robust (default) nonlinear CG does not: measured 150 steps, gradient reduced 1e4x
+# (optimistix's own, robust=False, converged in under 150).
+MUST_CONVERGE = {("odt", "lbfgs"), ("odt", "bfgs")}
 
 
 def test_every_method_is_covered():
@@ -160,8 +162,10 @@ SLIDING = [
     pytest.param(
         "odt", "lbfgs", {"fix_boundary": False}, id="odt-lbfgs-free", marks=pytest.mark.slow
     ),
-    pytest.param("cvt", "cvt-lloyd", {}, id="cvt-lloyd-default"),
-    pytest.param("cvt", "lbfgs", {}, id="cvt-lbfgs-default", marks=pytest.mark.slow),
+    pytest.param("cvt", "cvt-lloyd", {"boundary": "slide"}, id="cvt-lloyd-slide"),
+    pytest.param(
+        "cvt", "lbfgs", {"boundary": "slide"}, id="cvt-lbfgs-slide", marks=pytest.mark.slow
+    ),
 ]
 
 

@@ -22,9 +22,11 @@ def _ntq(mesh):
 def test_lloyd_warm_start_beats_the_plain_odt_fixed_point():
     sq = dm.unit_square()
     start = dm.initial_mesh(sq, 1200, seed=23)
-    plain = dm.optimize(start, "odt", max_steps=150)
-    warm = dm.optimize(start, "odt", max_steps=30, warm_start=120, domain=sq)
-    assert [s["stage"] for s in warm.stages] == ["cvt-lloyd warm start", "odt-fixed-point"]
+    plain = dm.optimize(start, "odt", max_steps=150, warm_start=0)
+    warm = dm.optimize(
+        start, "odt", max_steps=30, warm_start=120, warm_start_method="cvt-lloyd", domain=sq
+    )
+    assert [s["stage"] for s in warm.stages] == ["cvt-lloyd (cvt) warm start", "odt-fixed-point"]
     assert warm.stages[0]["n_steps"] == 120 or warm.stages[0]["result"] != "max_steps_reached"
     q_plain, q_warm = _ntq(plain.mesh), _ntq(warm.mesh)
     assert EQUILATERAL_ODT < q_warm < q_plain - 0.01

@@ -85,8 +85,6 @@ class AbstractEnergy(eqx.Module):
     needs_delaunay: ClassVar[bool] = False
     """Whether the energy is only defined on the Delaunay mesh (then `flip="never"` is
     refused)."""
-    fixes_boundary_by_default: ClassVar[bool] = False
-    """The default of `fix_boundary` in `optimize`."""
     order_invariant: ClassVar[bool] = False
     """Whether the value is independent of the vertex numbering (then `optimize` may
     renumber the vertices for memory locality)."""
@@ -189,7 +187,6 @@ class ODTEnergy(AbstractEnergy):
     quad_degree: int = eqx.field(static=True)
 
     fixed_point_method: ClassVar[str | None] = "odt-fixed-point"
-    fixes_boundary_by_default: ClassVar[bool] = True
     order_invariant: ClassVar[bool] = True
 
     def __init__(self, u=None, rho=None, *, quad_degree: int | None = None, degree=None):

@@ -1,0 +1,196 @@
+"""Issue 12's robustness claims at small N: every method from adversarial starts ends
+valid, Delaunay and well shaped; the boundary trace (the default boundary rule) puts the
+sliding vertices where an independent computation of the 1-D model says; the defaults
+(warm start, robust methods) resolve as documented.
+
+The starts were not used to tune anything: a disk of radius 0.02 holding every interior
+point, a strongly graded start (x = u^4), a jittered lattice, and random points on the
+sides instead of evenly spaced ones.
+"""
+
+import numpy as np
+import pytest
+import scipy.integrate
+import scipy.optimize
+import scipy.spatial
+from helpers import assert_exact_delaunay
+
+import diffmesh as dm
+from diffmesh import VertexKind as K
+
+
+SQ = dm.unit_square()
+
+
+def _sides(k, rng=None):
+    """Points on the four sides of the unit square, corners included: `k` per side,
+    evenly spaced, or (with `rng`) at random positions at least 0.02 from the corners."""
+    if rng is None:
+        t = [np.linspace(0, 1, k, endpoint=False) for _ in range(4)]
+    else:
+        t = [np.concatenate([[0.0], np.sort(rng.uniform(0.02, 0.98, k - 1))]) for _ in range(4)]
+    z = [0 * s for s in t]
+    return np.concatenate(
+        [
+            np.stack([t[0], z[0]], 1),
+            np.stack([1 + z[1], t[1]], 1),
+            np.stack([1 - t[2], 1 + z[2]], 1),
+            np.stack([z[3], 1 - t[3]], 1),
+        ]
+    )
+
+
+def adversarial_start(kind: str, n: int = 300, seed: int = 0) -> dm.Mesh:
+    rng = np.random.default_rng(seed)
+    k = max(2, int(round(np.sqrt(n))))
+    b = _sides(k, rng if kind == "uneven-boundary" else None)
+    m = n - len(b)
+    if kind == "disk":
+        r, a = 0.02 * np.sqrt(rng.random(m)), 2 * np.pi * rng.random(m)
+        inner = 0.5 + np.stack([r * np.cos(a), r * np.sin(a)], 1)
+    elif kind == "graded":
+        u = rng.random((m, 2))
+        inner = np.stack([u[:, 0] ** 4, u[:, 1]], 1)
+        inner = inner[(inner[:, 0] > 1e-9) & (inner[:, 0] < 1 - 1e-9)]
+    elif kind == "lattice":
+        g = (np.arange(int(np.sqrt(m)) + 1) + 0.5) / (int(np.sqrt(m)) + 1)
+        xy = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)[:m]
+        inner = np.clip(xy + 0.4 * (g[1] - g[0]) * (rng.random(xy.shape) - 0.5), 1e-3, 1 - 1e-3)
+    elif kind == "uneven-boundary":
+        inner = rng.random((m, 2))
+    else:
+        raise ValueError(kind)
+    pts = np.unique(np.concatenate([b, inner]), axis=0)
+    return dm.Mesh.from_arrays(pts, scipy.spatial.Delaunay(pts).simplices, domain=SQ)
+
+
+def _check_run(start, sol, min_angle=30.0, max_angle=120.0):
+    assert (sol.history["n_inverted"] == 0).all()
+    mesh = sol.mesh
+    assert dm.check_mesh(mesh) == []
+    assert_exact_delaunay(np.asarray(mesh.points), np.asarray(mesh.triangles), hull=False)
+    ang = np.asarray(dm.angles(mesh, degrees=True))
+    assert ang.min() >= min_angle, ang.min()
+    assert ang.max() <= max_angle, ang.max()
+    kind = np.asarray(start.vertex_kind)
+    p0, p1 = np.asarray(start.points), np.asarray(mesh.points)
+    assert np.array_equal(p1[kind == K.CORNER], p0[kind == K.CORNER])
+    sl = kind == K.SLIDING
+    on_side = np.minimum.reduce([p1[:, 0], p1[:, 1], 1 - p1[:, 0], 1 - p1[:, 1]])
+    assert np.abs(on_side[sl]).max() <= 1e-12
+
+
+# CI: one run per start; the other method x energy pairs under -m slow. Measured at
+# N = 300, 300 steps (ODT: 100 warm-start + 200): min angle 34.1-40.7 degrees, max
+# 91-108, no inversion, for all 8 pairs and all 4 starts.
+CASES = [
+    ("disk", "odt", "odt-fixed-point"),
+    ("graded", "cvt", "lbfgs"),
+    ("lattice", "odt", "lbfgs"),
+    ("uneven-boundary", "cvt", "cvt-lloyd"),
+]
+PAIRS = [
+    ("odt", "odt-fixed-point"),
+    ("odt", "lbfgs"),
+    ("odt", "nonlinear-cg"),
+    ("odt", "gradient-descent"),
+    ("cvt", "cvt-lloyd"),
+    ("cvt", "lbfgs"),
+    ("cvt", "nonlinear-cg"),
+    ("cvt", "gradient-descent"),
+]
+PARAMS = [
+    pytest.param(s, e, m, id=f"{s}-{e}-{m}", marks=[] if (s, e, m) in CASES else [pytest.mark.slow])
+    for s in ("disk", "graded", "lattice", "uneven-boundary")
+    for e, m in PAIRS
+]
+
+
+@pytest.mark.parametrize("start_kind, energy, method", PARAMS)
+def test_every_method_from_adversarial_starts(start_kind, energy, method):
+    start = adversarial_start(start_kind)
+    assert np.asarray(dm.angles(start, degrees=True)).min() < 5.0  # the start is bad
+    steps = 200 if energy == "odt" else 300
+    sol = dm.optimize(start, energy, method, domain=SQ, max_steps=steps)
+    _check_run(start, sol)
+
+
+def test_trace_targets_against_independent_quadrature():
+    """The 1-D model's targets against scipy: on each side, the k sliding vertices split
+    the integral of rho^(1/4) along it into k + 1 equal parts (quad + brentq)."""
+    rho = dm.GaussianBumps([[0.3, 0.1]], [0.2], [15.0])
+    start = adversarial_start("uneven-boundary", 200, seed=5)
+    t = np.asarray(dm.trace_targets(start, rho))
+    kind = np.asarray(start.vertex_kind)
+    seg_of = np.asarray(start.vertex_segment)
+    segs = np.asarray(start.segments)
+    p0 = np.asarray(start.points)
+    for j, (a, b) in enumerate(segs):
+        on = np.flatnonzero((kind == K.SLIDING) & (seg_of == j))
+        order = on[np.argsort((p0[on] - a) @ (b - a))]
+
+        def w(s, a=a, b=b):
+            return float(rho(np.asarray(a + s * (b - a)))) ** 0.25
+
+        total = scipy.integrate.quad(w, 0, 1, limit=200)[0]
+        for r, v in enumerate(order):
+            goal = (r + 1) / (len(order) + 1) * total
+            s = scipy.optimize.brentq(
+                lambda x, g=goal: scipy.integrate.quad(w, 0, x, limit=200)[0] - g, 0, 1, xtol=1e-13
+            )
+            want = a + s * (b - a)
+            # the model's integral is a 257-point trapezoid rule: ~1e-5 of the side
+            assert np.abs(t[v] - want).max() <= 2e-5, (j, r)
+    assert np.array_equal(t[kind != K.SLIDING], p0[kind != K.SLIDING])
+    # uniform rho: equal spacing to rounding
+    u = np.asarray(dm.trace_targets(start, dm.Uniform()))
+    bottom = np.sort(u[(kind != K.INTERIOR) & (np.abs(u[:, 1]) < 1e-14), 0])
+    assert np.abs(np.diff(np.diff(bottom))).max() <= 1e-12
+
+
+@pytest.mark.parametrize("energy", ["cvt", pytest.param("odt", marks=pytest.mark.slow)])
+def test_trace_boundary_slides_to_the_model_and_stays_on_the_segments(energy):
+    start = adversarial_start("uneven-boundary", 300, seed=7)
+    sol = dm.optimize(start, energy, domain=SQ, max_steps=150)
+    kind = np.asarray(start.vertex_kind)
+    p0, p1 = np.asarray(start.points), np.asarray(sol.mesh.points)
+    sl = kind == K.SLIDING
+    moved = np.linalg.norm(p1[sl] - p0[sl], axis=-1)
+    assert moved.max() > 0.5 / np.sqrt(300)  # the boundary really moved
+    # at the end every sliding vertex is at its target: the sides evenly spaced
+    want = np.asarray(dm.trace_targets(sol.mesh, dm.Uniform()))
+    assert np.abs(p1[sl] - want[sl]).max() <= 1e-12
+    _check_run(start, sol, min_angle=30.0, max_angle=120.0)
+
+
+def test_boundary_options_resolve_and_refuse_contradictions():
+    assert dm.SolverOptions().boundary_rule == "trace"
+    assert dm.SolverOptions(fix_boundary=True).boundary_rule == "fixed"
+    assert dm.SolverOptions(fix_boundary=False).boundary_rule == "slide"
+    assert dm.SolverOptions(boundary="slide", fix_boundary=False).boundary_rule == "slide"
+    with pytest.raises(ValueError, match="contradicts"):
+        dm.SolverOptions(boundary="trace", fix_boundary=True)
+    with pytest.raises(ValueError, match="`boundary` must be one of"):
+        dm.SolverOptions(boundary="free")
+    # (under the test suite's jaxtyping hook the annotation refuses it first)
+    with pytest.raises((ValueError, TypeError), match="robust"):
+        dm.SolverOptions(robust="yes")
+    with pytest.raises(ValueError, match="`warm_start_method` must be one of"):
+        dm.SolverOptions(warm_start_method="bfgs")
+
+
+def test_default_warm_start_only_for_isotropic_odt():
+    from diffmesh._solve import _resolve_warm_start
+
+    def warm(energy, u=None, **kw):
+        return _resolve_warm_start(dm.SolverOptions(**kw), energy, u).warm_start
+
+    assert warm("odt") == 100 and warm("odt", max_steps=20) == 10
+    assert warm(dm.ODTEnergy(rho=dm.GaussianBumps([[0.5, 0.5]], [0.2], [3.0]))) == 100
+    assert warm("cvt") == 0 and warm(dm.CVTEnergy()) == 0
+    assert warm("odt", u=dm.QuadraticForm([[4.0, 0.0], [0.0, 1.0]])) == 0
+    assert warm("odt", flip="never") == 0 and warm("odt", warm_start=7) == 7
+    mesh = dm.initial_mesh(SQ, 150, kind="random", seed=2)
+    odt = dm.optimize(mesh, "odt", max_steps=20, domain=SQ)
+    assert [s["stage"] for s in odt.stages] == ["lbfgs (cvt) warm start", "odt-fixed-point"]
+    assert odt.stages[0]["n_steps"] <= 10 and odt.n_steps <= 20
