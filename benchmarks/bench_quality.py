@@ -99,6 +99,14 @@ def first_at_quality(sol, mesh, energy):
     return int(hit[0]) if hit.size else None
 
 
+def _first(first, warm):
+    if first is None:
+        return "never"
+    if first == 0 and warm:
+        return f"met by the warm start ({warm})"
+    return str(first)
+
+
 def table(doc):
     meta = doc["meta"]
     lines = [
@@ -118,7 +126,7 @@ def table(doc):
             f"{r['NE_cvt']:.5f} | {r['min_angle_deg']:.1f}° / "
             f"{r.get('max_angle_deg', float('nan')):.1f}° | {r['below_20']} | "
             f"{r['iterations']}{f' (+ {warm})' if warm else ''} | "
-            f"{'never' if first is None else first} | {r['wall_s']:.1f} |"
+            f"{_first(first, warm)} | {r['wall_s']:.1f} |"
         )
     return "\n".join(lines)
 
