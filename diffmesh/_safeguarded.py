@@ -184,17 +184,19 @@ class Safeguarded(AbstractMethod):
         tries, res = jax.lax.while_loop(
             lambda c: (c[0] < 3) & ~c[1].accepted, body, (jnp.int32(0), keep)
         )
-        # the quasi-Newton direction failed: forget the model
-        reset = res.accepted & (tries > 1)
+        # the quasi-Newton direction failed: forget the model. `reset` (the history's
+        # record) is the memory policy's: a flipping pass under memory="reset"
+        reset = jnp.asarray(False)
         if self.reset_on_flip:
-            reset = reset | (res.n_flips > 0)
+            reset = res.n_flips > 0
+        forget = (res.accepted & (tries > 1)) | reset
         s_new = res.mesh.points - mesh.points
         y_new = res.gradient - g
         sy = _dot(s_new, y_new)
         ok = res.accepted & (sy > 1e-10 * jnp.sqrt(_dot(s_new, s_new) * _dot(y_new, y_new)))
         ok = ok & jnp.isfinite(sy)
         if self.rule == "lbfgs":
-            valid = jnp.where(reset, jnp.zeros_like(st.valid), st.valid)
+            valid = jnp.where(forget, jnp.zeros_like(st.valid), st.valid)
             push = lambda buf, new: jnp.concatenate([new[None], buf[:-1]])  # noqa: E731
             s = jnp.where(ok, push(st.s, s_new), st.s)
             y = jnp.where(ok, push(st.y, y_new), st.y)
@@ -203,13 +205,13 @@ class Safeguarded(AbstractMethod):
         else:
             used = res.mesh.points - mesh.points
             alpha = jnp.where(res.alpha > 0, res.alpha, 1.0)
-            d_used = jnp.where(res.accepted & ~reset, used / alpha, jnp.zeros_like(used))
+            d_used = jnp.where(res.accepted & ~forget, used / alpha, jnp.zeros_like(used))
             new = SafeguardedState(
                 res.gradient,
                 res.direction,
                 g[None],  # the previous gradient, for Polak-Ribiere
                 st.y,
-                jnp.asarray([True]) & res.accepted & ~reset,
+                jnp.asarray([True]) & res.accepted & ~forget,
                 d_used,
                 zg,
             )

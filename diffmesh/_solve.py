@@ -467,16 +467,23 @@ def warm_start(mesh, energy, rho, u, domain, options: SolverOptions, reorder=Non
     """Run the warm start that `options` asks for (`SolverOptions.warm_start`):
     `(mesh after it, options for the method with warm_start resolved, stage records or
     None)`."""
-    options = _resolve_warm_start(options, energy, u)
+    options = _resolve_warm_start(options, energy, u, mesh.n_points)
     if options.warm_start == 0:
         return mesh, options, None
     mesh, record = _lloyd_warm_start(mesh, energy, rho, domain, options, reorder)
     return mesh, options, (record,)
 
 
-def _resolve_warm_start(options: SolverOptions, energy, u) -> SolverOptions:
+WARM_START_MIN_POINTS = 1000
+"""The automatic ODT warm start needs at least this many vertices: it compiles a CVT loop
+(10-17 s on the 2-core machine), more than a small ODT run takes, and the poor ODT minima
+it escapes were measured at N = 1e4 and 1e5."""
+
+
+def _resolve_warm_start(options: SolverOptions, energy, u, n_points: int) -> SolverOptions:
     """`options` with `warm_start` an integer: `None` is `min(100, max_steps // 2)` for
-    the isotropic ODT energy (before the method's `max_steps`), and 0 otherwise."""
+    the isotropic ODT energy on meshes of at least `WARM_START_MIN_POINTS` vertices
+    (before the method's `max_steps`), and 0 otherwise."""
     if options.warm_start is not None:
         return options
     if isinstance(energy, str):
@@ -484,7 +491,7 @@ def _resolve_warm_start(options: SolverOptions, energy, u) -> SolverOptions:
     else:
         isotropic = isinstance(energy, ODTEnergy) and isinstance(energy.u, SquaredNorm)
     # flip="never" keeps the ODT mesh's connectivity; CVT needs the Delaunay one
-    auto = isotropic and options.flip != "never"
+    auto = isotropic and options.flip != "never" and n_points >= WARM_START_MIN_POINTS
     warm = min(100, options.max_steps // 2) if auto else 0
     return dataclasses.replace(options, warm_start=warm)
 
