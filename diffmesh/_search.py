@@ -105,7 +105,12 @@ class FeasibleBacktracking(eqx.Module):
         never = (mesh, jnp.int32(0), jnp.asarray(jnp.inf, e0.dtype), keep.gradient, keep.direction)
         alpha, _, out = jax.lax.while_loop(cond, body, (alpha, 0, never))
         m, n_flips, e1, g1, d1 = out
-        ok = (e1 <= e0 + slack) & jnp.isfinite(e1) & (alpha >= self.min_alpha)
+        # a step that moves no point (every moving vertex held, or a direction below
+        # rounding) is not a step: the method's next direction is tried (measured: CVT
+        # L-BFGS from 300 points in a disk of radius 0.02 "accepted" such steps and
+        # stalled at 0.6 degrees)
+        moved = jnp.any(m.points != p)
+        ok = (e1 <= e0 + slack) & jnp.isfinite(e1) & (alpha >= self.min_alpha) & moved
         new = StepResult(m, n_flips, e1, g1, d1, alpha, ok)
         old = eqx.tree_at(lambda r: (r.energy, r.accepted), keep, (e0, ok))
         return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)

@@ -82,21 +82,16 @@ def _check_run(start, sol, min_angle=30.0, max_angle=120.0):
 
 # CI: one run per start; the other method x energy pairs under -m slow. ODT runs with
 # the warm start (`warm_start=100`, the default from 1000 vertices up): without it, at
-# N = 300, ODT L-BFGS ended at 1.9 degrees from the disk start and 0.4 from the uneven
-# boundary (no inversion; poor ODT minima). Measured at N = 300 with it: 38-39 degrees
-# from the lattice, graded and uneven starts for all 4 ODT methods, max 91-94; CVT
-# 34.1-40.7.
+# N = 300, ODT ends in poor minima (measured: L-BFGS 26.5 degrees from the disk start,
+# 2.7 from the uneven boundary; gradient descent 3.9; no inversion). Measured at N = 300
+# with it: 38-41 degrees for all 4 ODT methods from all 4 starts, max 91-94; CVT
+# 35.5-41.6, max 92-108.
 CASES = [
     ("graded", "odt", "odt-fixed-point"),
     ("graded", "cvt", "lbfgs"),
     ("lattice", "odt", "lbfgs"),
     ("uneven-boundary", "cvt", "cvt-lloyd"),
 ]
-# Not met: ODT from the disk start reaches 23.1-29.2 degrees (fixed point 28.5, L-BFGS
-# 29.2, nonlinear CG 23.1, gradient descent 25.0; max 104-108), below issue 12's 30. The
-# test holds it to 20 (the old L-BFGS ended near 0) and the gap is reported in the
-# closing note.
-MIN_ANGLE = {("disk", "odt"): 20.0}
 PAIRS = [
     ("odt", "odt-fixed-point"),
     ("odt", "lbfgs"),
@@ -122,7 +117,7 @@ def test_every_method_from_adversarial_starts(start_kind, energy, method):
         sol = dm.optimize(start, energy, method, domain=SQ, max_steps=200, warm_start=100)
     else:
         sol = dm.optimize(start, energy, method, domain=SQ, max_steps=300)
-    _check_run(start, sol, min_angle=MIN_ANGLE.get((start_kind, energy), 30.0))
+    _check_run(start, sol)
 
 
 def test_trace_targets_against_independent_quadrature():
