@@ -78,7 +78,7 @@ class SolverOptions:
     - `warm_start`: for the ODT energy, this many CVT iterations first (by
       `warm_start_method`), with the same density and boundary rule, then the method for
       `max_steps` (0: none). `None` (the default): for the isotropic ODT energy
-      ($u = \\|x\\|^2$) on meshes of at least 1000 vertices, `min(100, max_steps // 2)`
+      ($u = \\|x\\|^2$) on meshes of at least 5000 vertices, `min(100, max_steps // 2)`
       iterations (so the default 200 steps run 300 in all), otherwise none (a CVT loop
       compiles in 10-17 s, longer than a small ODT run). From random starts the ODT fixed point stalls in poor local
       minima: N_T Q 0.620-0.622 after 300 iterations at N = 1e4 and 1e5 (two seeds

@@ -474,10 +474,11 @@ def warm_start(mesh, energy, rho, u, domain, options: SolverOptions, reorder=Non
     return mesh, options, (record,)
 
 
-WARM_START_MIN_POINTS = 1000
+WARM_START_MIN_POINTS = 5000
 """The automatic ODT warm start needs at least this many vertices: it compiles a CVT loop
-(10-17 s on the 2-core machine), more than a small ODT run takes, and the poor ODT minima
-it escapes were measured at N = 1e4 and 1e5."""
+(10-17 s on the 2-core machine), more than a whole ODT run of a few thousand vertices
+takes (the CLI's default job has 2000), and the poor ODT minima it escapes were measured
+at N = 1e4 and 1e5. Smaller meshes get it with `warm_start=k`."""
 
 
 def _resolve_warm_start(options: SolverOptions, energy, u, n_points: int) -> SolverOptions:

@@ -80,17 +80,15 @@ def _check_run(start, sol, min_angle=30.0, max_angle=120.0):
     assert np.abs(on_side[sl]).max() <= 1e-12
 
 
-# CI: one run per start; the other method x energy pairs under -m slow. ODT runs with
-# the warm start (`warm_start=100`, the default from 1000 vertices up): without it, at
+# CI: one ODT and one CVT case; the other 30 under -m slow. ODT runs with
+# the warm start (`warm_start=100`, the default from 5000 vertices up): without it, at
 # N = 300, ODT ends in poor minima (measured: L-BFGS 26.5 degrees from the disk start,
 # 2.7 from the uneven boundary; gradient descent 3.9; no inversion). Measured at N = 300
 # with it: 38-41 degrees for all 4 ODT methods from all 4 starts, max 91-94; CVT
 # 35.5-41.6, max 92-108.
-CASES = [
-    ("graded", "odt", "odt-fixed-point"),
-    ("graded", "cvt", "lbfgs"),
-    ("lattice", "odt", "lbfgs"),
-    ("uneven-boundary", "cvt", "cvt-lloyd"),
+CASES = [  # CI time: two cases in CI
+    ("disk", "odt", "odt-fixed-point"),
+    ("uneven-boundary", "cvt", "lbfgs"),
 ]
 PAIRS = [
     ("odt", "odt-fixed-point"),
@@ -192,12 +190,12 @@ def test_default_warm_start_only_for_isotropic_odt():
         return _resolve_warm_start(dm.SolverOptions(**kw), energy, u, n).warm_start
 
     assert warm("odt") == 100 and warm("odt", max_steps=20) == 10
-    assert warm("odt", n=999) == 0  # small meshes: the CVT compilation outweighs the run
+    assert warm("odt", n=4999) == 0  # small meshes: the CVT compilation outweighs the run
     assert warm(dm.ODTEnergy(rho=dm.GaussianBumps([[0.5, 0.5]], [0.2], [3.0]))) == 100
     assert warm("cvt") == 0 and warm(dm.CVTEnergy()) == 0
     assert warm("odt", u=dm.QuadraticForm([[4.0, 0.0], [0.0, 1.0]])) == 0
     assert warm("odt", flip="never") == 0 and warm("odt", warm_start=7, n=10) == 7
-    mesh = dm.initial_mesh(SQ, 1000, kind="random", seed=2)
-    odt = dm.optimize(mesh, "odt", max_steps=20, domain=SQ)
+    mesh = dm.initial_mesh(SQ, 150, kind="random", seed=2)
+    odt = dm.optimize(mesh, "odt", max_steps=20, domain=SQ, warm_start=10)
     assert [s["stage"] for s in odt.stages] == ["lbfgs (cvt) warm start", "odt-fixed-point"]
     assert odt.stages[0]["n_steps"] <= 10 and odt.n_steps <= 20
