@@ -16,6 +16,16 @@ from ._boundary import constrain_displacement
 from ._geometry import signed_areas
 
 
+def patch_areas(mesh, rho=None):
+    """$\\sum_{\\tau \\ni p_i} |\\tau|$ per vertex, or with `rho` the weighted
+    $\\sum_{\\tau \\ni p_i} \\rho(c_\\tau) |\\tau|$ ($c_\\tau$ the centroid)."""
+    p, tri = mesh.points, mesh.triangles
+    area = jnp.abs(signed_areas(p, tri))
+    if rho is not None:
+        area = area * jnp.asarray(rho(jnp.mean(p[tri], axis=1)), p.dtype)
+    return jnp.zeros(p.shape[0], p.dtype).at[tri.reshape(-1)].add(jnp.repeat(area, 3))
+
+
 def diagonal_newton_direction(mesh, gradient):
     """$d_i = -\\nabla_{p_i} E \\,/\\, (\\tfrac23 \\sum_{\\tau \\ni p_i} |\\tau|)$ at interior
     vertices, zero elsewhere: the per-vertex Newton step of the ODT energy
@@ -26,8 +36,6 @@ def diagonal_newton_direction(mesh, gradient):
     simultaneous moves); this one is. Interior vertices only: on the boundary the ODT
     gradient favours collapsing boundary triangles (their area leaves the energy).
     """
-    p = mesh.points
-    area = jnp.abs(signed_areas(p, mesh.triangles))
-    w = jnp.zeros(p.shape[0], p.dtype).at[mesh.triangles.reshape(-1)].add(jnp.repeat(area, 3))
+    w = patch_areas(mesh)
     d = -gradient / (2.0 * jnp.maximum(w, 1e-300) / 3.0)[:, None]
     return constrain_displacement(mesh, d, fix_boundary=True)

@@ -37,9 +37,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._descent import diagonal_newton_direction
+from ._descent import diagonal_newton_direction, patch_areas
 from ._energy._base import ODTEnergy
-from ._geometry import signed_areas
 from ._methods import AbstractMethod, Step
 from ._search import FeasibleBacktracking
 
@@ -73,13 +72,9 @@ def diagonal_inverse(mesh, gradient, fixed_point, rho, *, odt: bool):
     Other energies: $h_i = -d_i \\cdot g_i / |g_i|^2$ from the fixed-point step $d_i$
     (CVT: exactly $1 / 2 m_i$, Lloyd's step is $-g_i / 2 m_i$), and where that is not
     positive, its mean over the vertices where it is."""
-    p = mesh.points
-    tri = mesh.triangles
     if odt:
-        c = jnp.mean(p[tri], axis=1)
-        area = jnp.abs(signed_areas(p, tri)) * jnp.asarray(rho(c), p.dtype)
-        w = jnp.zeros(p.shape[0], p.dtype).at[tri.reshape(-1)].add(jnp.repeat(area, 3))
-        return 1.5 / jnp.maximum(w, jnp.finfo(p.dtype).tiny)
+        w = patch_areas(mesh, rho)
+        return 1.5 / jnp.maximum(w, jnp.finfo(w.dtype).tiny)
     gg = jnp.sum(gradient * gradient, axis=-1)
     dg = -jnp.sum(fixed_point * gradient, axis=-1)
     ok = (gg > 0) & (dg > 0)
@@ -123,7 +118,7 @@ class Safeguarded(AbstractMethod):
         odt = isinstance(problem.energy, ODTEnergy)
         h = diagonal_inverse(mesh, g, st.fixed_point, problem.energy.rho, odt=odt)[:, None]
         if self.rule == "gradient-descent":
-            return -h * g, st.direction, st.zg
+            return -h * g, st.zg
         if self.rule == "nonlinear-cg":
             z = h * g
             zg = _dot(z, g)
@@ -135,7 +130,7 @@ class Safeguarded(AbstractMethod):
             # the step along d that minimises the model with Hessian diag(1 / h) (1 for
             # d = -h g): CG needs its step length, the search only shortens a step
             scale = -_dot(g, d) / jnp.maximum(_dot(d, d / h), jnp.finfo(g.dtype).tiny)
-            return jnp.clip(scale, 0.0, 4.0) * d, st.direction, zg
+            return jnp.clip(scale, 0.0, 4.0) * d, zg
 
         def first(q, pair):
             s, y, ok = pair
@@ -161,12 +156,12 @@ class Safeguarded(AbstractMethod):
             return r + jnp.where(ok, a - b, 0.0) * s, None
 
         r, _ = jax.lax.scan(second, r, (st.s, st.y, st.valid, alphas), reverse=True)
-        return -r, st.direction, st.zg
+        return -r, st.zg
 
     def step(self, problem, mesh, state, energy, k):
         st = state
         g, fp = st.gradient, st.fixed_point
-        qn, _, zg = self._direction(problem, mesh, st)
+        qn, zg = self._direction(problem, mesh, st)
         qn = problem.constrain(mesh, qn)
         # not a descent direction (a stale model): the fixed point's step instead
         descent = _dot(qn, g) < 0

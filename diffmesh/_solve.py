@@ -84,8 +84,9 @@ class LoopState(eqx.Module):
 
 
 _PLACE_SAFETY = 0.9
-_PLACE_REACH = 1.0 / 3.0
 """The fraction of the largest non-inverting move a boundary placement takes."""
+_PLACE_REACH = 1.0 / 3.0
+"""The longest boundary placement move per iteration, over the longest incident edge."""
 
 
 def _record(history: dict, k, values: dict) -> dict:
