@@ -92,7 +92,20 @@ def main():
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--one", nargs=2, metavar=("METHOD", "N"), help=argparse.SUPPRESS)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    ap.add_argument("--tag", default="energy", help="results file name (and README markers)")
+    ap.add_argument(
+        "--table",
+        action="store_true",
+        help="only rewrite the README tables (energy, energy_fan) from their results",
+    )
     args = ap.parse_args()
+    if args.table:
+        with open(os.path.join(args.out, "energy.json")) as fh:
+            clipped = json.load(fh)
+        write_readme(clipped)
+        with open(os.path.join(args.out, "energy_fan.json")) as fh:
+            write_readme(json.load(fh), clipped, "energy_fan")
+        return
     if args.one:
         print(json.dumps(one(args.one[0], int(args.one[1]), args.repeats)))
         return
@@ -109,22 +122,68 @@ def main():
             print(json.dumps(row), flush=True)
             rows.append(row)
     os.makedirs(args.out, exist_ok=True)
-    path = os.path.join(args.out, "energy.json")
+    path = os.path.join(args.out, f"{args.tag}.json")
+    doc = {"machine": platform.platform(), "cpus": os.cpu_count(), "rows": rows}
     with open(path + ".tmp", "w") as f:
-        json.dump(
-            {"machine": platform.platform(), "cpus": os.cpu_count(), "rows": rows}, f, indent=2
-        )
+        json.dump(doc, f, indent=2)
     os.replace(path + ".tmp", path)
+    print(table(doc))
+
+
+def table(doc: dict, clipped: dict | None = None) -> str:
+    """The README table of a results file (benchmarks/README.md, "energy" markers; with
+    `clipped`, the results holding the cvt-clipped rows, the "energy_fan" table and its
+    comparison column). A method run at some sizes but not at others gets a "not run" row
+    with its peak memory projected linearly in N."""
+    rows = doc["rows"]
     ref = {r["n_points"]: r["median_s"] for r in rows if r["method"] == "numpy-odt"}
-    print("| method | N | T | value+grad (ms) | vs NumPy ODT | first call (s) | peak RSS (MiB) |")
-    print("|---|---|---|---|---|---|---|")
-    for r in rows:
-        ratio = ref.get(r["n_points"], float("nan")) / r["median_s"]
-        print(
-            f"| {r['method']} | {r['n_points']:,} | {r['n_triangles']:,} | "
-            f"{1e3 * r['median_s']:.2f} | {ratio:.2f}x | {r['first_call_s']:.2f} | "
-            f"{r['peak_rss_mib']:.0f} |"
-        )
+    head = (
+        "| method | N | T | value+grad (ms) | speed vs NumPy ODT (same run) | first call (s) | "
+        "peak RSS (MiB) |"
+    )
+    lines = [head + (" vs cvt-clipped |" if clipped else ""), "|---|---|---|---|---|---|---|"]
+    lines[1] += "---|" if clipped else ""
+    clip = {
+        r["n_points"]: r for r in (clipped or {}).get("rows", []) if r["method"] == "cvt-clipped"
+    }
+    sizes = sorted({r["n_points"] for r in rows})
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    for n in sizes:
+        for m in methods:
+            row = [r for r in rows if r["method"] == m and r["n_points"] == n]
+            if not row:
+                done = [r for r in rows if r["method"] == m and r["n_points"] < n]
+                big = max(done, key=lambda r: r["n_points"])
+                rss = big["peak_rss_mib"] * n / big["n_points"]
+                lines.append(
+                    f"| {m} | {n:,} | — | not run | — | — | projected ≈ {round(rss, -3):,.0f} |"
+                )
+                continue
+            r = row[0]
+            line = (
+                f"| {r['method']} | {r['n_points']:,} | {r['n_triangles']:,} | "
+                f"{1e3 * r['median_s']:.2f} | {ref[n] / r['median_s']:.2f}× | "
+                f"{r['first_call_s']:.2f} | {r['peak_rss_mib']:.0f} |"
+            )
+            if clipped:
+                c = clip.get(n)
+                if r["method"] == "numpy-odt":
+                    cell = ""
+                elif c is None:
+                    cell = "(clipped not run)"
+                else:
+                    cell = f"{c['median_s'] / r['median_s']:.0f}× faster"
+                    if c["peak_rss_mib"] >= 2 * r["peak_rss_mib"]:
+                        cell += f", {c['peak_rss_mib'] / r['peak_rss_mib']:.0f}× less memory"
+                line += f" {cell} |"
+            lines.append(line)
+    return "\n".join(lines)
+
+
+def write_readme(doc: dict, clipped: dict | None = None, tag: str = "energy") -> None:
+    from _readme import replace_section
+
+    replace_section(tag, table(doc, clipped))
 
 
 if __name__ == "__main__":

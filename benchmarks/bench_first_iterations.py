@@ -4,6 +4,7 @@ host round trip), for the code in whatever `diffmesh` is imported (run it with
 `PYTHONPATH=<old checkout>` from outside the repository to time an older commit).
 
 Run:  python benchmarks/bench_first_iterations.py --out FILE.json   (appends one row)
+      python benchmarks/bench_first_iterations.py --out FILE.json --table   (README table)
 """
 
 from __future__ import annotations
@@ -16,7 +17,29 @@ import time
 
 import numpy as np
 
-import diffmesh as dm
+
+def table(doc: dict) -> str:
+    """The README table of a results file ("first_iterations" markers): one line per
+    commit, in the order first run, the first labelled before and the second after."""
+    commits = list(dict.fromkeys(r["commit"] for r in doc["rows"]))
+    labels = dict(zip(commits, ("before", "after"), strict=False))
+    runs = max(sum(r["commit"] == c for r in doc["rows"]) for c in commits)
+    lines = [
+        f"| code | iterations 2–20, median ms ({runs} runs) | iterations 2–20, mean ms | "
+        "later iterations, median ms |",
+        "|---|---|---|---|",
+    ]
+    for c in commits:
+        rows = [r for r in doc["rows"] if r["commit"] == c]
+
+        def col(key, rows=rows):
+            return ", ".join(f"{r[key]:.1f}" for r in rows)
+
+        lines.append(
+            f"| {labels.get(c, c)} ({c}) | {col('iterations_2_to_20_median_ms')} | "
+            f"{col('iterations_2_to_20_mean_ms')} | {col('later_median_ms')} |"
+        )
+    return "\n".join(lines)
 
 
 def main():
@@ -24,7 +47,15 @@ def main():
     ap.add_argument("--n", type=int, default=100_000)
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--out", required=True)
+    ap.add_argument("--table", action="store_true", help="only rewrite the README table")
     args = ap.parse_args()
+    if args.table:
+        from _readme import replace_section
+
+        with open(args.out) as fh:
+            return replace_section("first_iterations", table(json.load(fh)))
+    import diffmesh as dm
+
     m = dm.initial_mesh(dm.unit_square(), args.n, seed=0)
     stamps = []
     sol = dm.optimize(

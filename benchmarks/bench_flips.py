@@ -99,7 +99,12 @@ def main():
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--perturb", type=float, default=0.05, help="displacement / spacing")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    ap.add_argument("--table", action="store_true", help="only rewrite the README table")
+    ap.add_argument("--readme", action="store_true", help="rewrite the README table after")
     args = ap.parse_args()
+    if args.table:
+        with open(os.path.join(args.out, "flips.json")) as fh:
+            return write_readme(json.load(fh))
     rows = []
     for n in args.sizes:
         row = run(n, args.repeats, args.perturb)
@@ -118,19 +123,34 @@ def main():
     with open(tmp, "w") as f:
         json.dump({"meta": meta, "rows": rows}, f, indent=2)
     os.replace(tmp, path)
-    print(
-        "| N | T | illegal | pass (ms) | flips/pass | full (ms) | passes | flips | "
-        "scipy (ms) | dm.delaunay (ms) | scipy/full | compile (s) |"
-    )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        print(
+    doc = {"meta": meta, "rows": rows}
+    print(table(doc))
+    if args.readme:
+        write_readme(doc)
+
+
+def table(doc: dict) -> str:
+    """The README table of a results file (benchmarks/README.md, "flips" markers)."""
+    lines = [
+        "| N | T | illegal edges | 1 pass (ms) | flips in pass 1 | full repair (ms) | passes | "
+        "flips | scipy Delaunay (ms) | dm.delaunay (ms) | scipy / repair | compile (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in doc["rows"]:
+        lines.append(
             f"| {r['n_points']:,} | {r['n_triangles']:,} | {r['illegal_edges']:,} | "
             f"{1e3 * r['flip_pass_s']:.1f} | {r['flips_first_pass']:,} | "
             f"{1e3 * r['flip_full_s']:.1f} | {r['passes']} | {r['flips_total']:,} | "
             f"{1e3 * r['scipy_delaunay_s']:.1f} | {1e3 * r['dm_delaunay_s']:.1f} | "
-            f"{r['ratio_full_vs_scipy']:.2f}x | {r['compile_full_s']:.2f} |"
+            f"**{r['ratio_full_vs_scipy']:.1f}×** | {r['compile_full_s']:.2f} |"
         )
+    return "\n".join(lines)
+
+
+def write_readme(doc) -> None:
+    from _readme import replace_section
+
+    replace_section("flips", table(doc))
 
 
 if __name__ == "__main__":

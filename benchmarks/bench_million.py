@@ -18,10 +18,34 @@ import time
 
 import numpy as np
 
-import diffmesh as dm
+
+def table(doc: dict) -> str:
+    """The README tables of a results file (benchmarks/README.md, "million" markers)."""
+    it = doc["iterations"]
+    cap = "the cap" if doc["result"] == "max_steps_reached" else doc["result"]
+    lines = [
+        f"| mesh generation | compile + first {doc.get('chunk', 10)} iterations | per iteration | "
+        f"{it} iterations, total | flips | peak RSS | inverted, any iteration |",
+        "|---|---|---|---|---|---|---|",
+        f"| {doc['mesh_generation_s']:.1f} s | {doc['compile_and_first_chunk_s']:.1f} s | "
+        f"{doc['per_iteration_s']:.2f} s | {doc['wall_s']:.1f} s | {doc['flips_total']:,} | "
+        f"{doc['peak_rss_mib'] / 1024:.1f} GiB | {doc['max_inverted_any_iteration']} |",
+        "",
+        "| | min angle | max angle | radius ratio p1 / p50 | N_T·Q_ODT | illegal edges |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, q in (("start", doc["before"]), (f"after {it} iterations ({cap})", doc["after"])):
+        lines.append(
+            f"| {name} | {q['min_angle_deg']:.{2 if q['min_angle_deg'] < 1 else 1}f}° | "
+            f"{q['max_angle_deg']:.1f}° | {q['radius_ratio_p1']:.3f} / "
+            f"{q['radius_ratio_p50']:.3f} | {q['nt_q_odt']:.3f} | {q['illegal_edges']} |"
+        )
+    return "\n".join(lines)
 
 
 def quality(mesh):
+    import diffmesh as dm
+
     rr = np.asarray(dm.radius_ratio(mesh))
     return {
         "min_angle_deg": float(dm.min_angle(mesh, degrees=True)),
@@ -42,7 +66,16 @@ def main():
     ap.add_argument("--rtol", type=float, default=1e-8)
     ap.add_argument("--chunk", type=int, default=10)
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    ap.add_argument("--table", action="store_true", help="only rewrite the README tables")
     args = ap.parse_args()
+    path = os.path.join(args.out, f"million_{args.method}.json")
+    if args.table:
+        from _readme import replace_section
+
+        with open(path) as fh:
+            return replace_section("million", table(json.load(fh)))
+    import diffmesh as dm
+
     t = time.perf_counter()
     mesh = dm.initial_mesh(dm.unit_square(), args.n, kind="random", seed=0)
     t_mesh = time.perf_counter() - t
@@ -68,6 +101,7 @@ def main():
         "result": sol.result_name,
         "iterations": sol.n_steps,
         "mesh_generation_s": t_mesh,
+        "chunk": args.chunk,
         "wall_s": sol.wall_time_s,
         "compile_and_first_chunk_s": sol.compile_time_s,
         "per_iteration_s": per,
@@ -80,7 +114,7 @@ def main():
     }
     print(json.dumps(row, indent=1))
     os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, f"million_{args.method}.json"), "w") as fh:
+    with open(path, "w") as fh:
         json.dump(row, fh, indent=1)
 
 

@@ -10,8 +10,9 @@ own process (so that peak memory is the method's own):
   of the final mesh: min angle, radius-ratio percentiles, N E_CVT / |Omega|^2 (cells
   clipped to the square), N_T Q_ODT / |Omega|^2;
 - with `--converge`, the same methods to rtol 1e-10 (capped at `--max-steps`), and
-  the iterations and wall time each needs to come within 0.5 % of the best energy
-  reached by either method of that energy (time to quality);
+  the iterations each needs to come within 0.5 % of the best energy reached by either
+  method of that energy (time to quality), with the estimated seconds (iterations x
+  the mean time per iteration) and the measured ones (from the saved chunk times);
 - peers in the same run, when installed (`pip install -e ".[bench]"`): CGAL's
   `lloyd_optimize_mesh_2` on a constrained Delaunay triangulation of the same points,
   and a plain NumPy vectorised ODT energy + gradient (`bench_energy.py`'s peer).
@@ -20,6 +21,7 @@ own process (so that peak memory is the method's own):
 
 Run:  python benchmarks/bench_scale.py --sizes 1000 10000 100000 1000000 --steps 20
       python benchmarks/bench_scale.py --sizes 10000 100000 --converge --max-steps 3000
+      python benchmarks/bench_scale.py --table --tag TAG   (re-render a README section)
 """
 
 from __future__ import annotations
@@ -68,10 +70,11 @@ def run_method(path, energy, method, steps, converge, max_steps):
     d = np.load(path)
     mesh = dm.Mesh.from_arrays(d["points"], d["triangles"], domain=dm.unit_square())
     n = mesh.n_points
-    stamps = []
+    stamps, steps_at = [], []
 
     def progress(k, e):
         stamps.append(time.perf_counter())
+        steps_at.append(k)
 
     t0 = time.perf_counter()
     sol = dm.optimize(
@@ -102,6 +105,7 @@ def run_method(path, energy, method, steps, converge, max_steps):
     }
     if converge:
         stamps.clear()
+        steps_at.clear()
         t0 = time.perf_counter()
         sol = dm.optimize(
             mesh,
@@ -120,7 +124,11 @@ def run_method(path, energy, method, steps, converge, max_steps):
             converge_result=sol.result_name,
             converge_iterations=sol.n_steps,
             converge_per_iteration_ms=1e3 * per_it,
-            converge_wall_s=float(per_it * sol.n_steps),
+            # an estimate (iterations x the mean), not a measurement: see the next two
+            converge_est_s=float(per_it * sol.n_steps),
+            # measured: seconds from the call to the end of each chunk, and its iterations
+            converge_chunk_end_s=(ts - t0).tolist(),
+            converge_chunk_end_steps=list(steps_at),
             converge_energy_normalized=float(sol.history["energy"][-1]) * n,
             converge_min_angle_deg=float(sol.history["min_angle_deg"][-1]),
             energy_history=(np.asarray(sol.history["energy"]) * n).tolist(),
@@ -231,8 +239,11 @@ def spawn(kind, mesh_path, args):
 
 
 def time_to_quality(rows, tol=0.005):
-    """Per energy and N: iterations and seconds (iterations times the run's mean time
-    per iteration) each method needs to come within `tol` of the best energy of the two."""
+    """Per energy and N: the iterations each method needs to come within `tol` of the
+    better of the two final energies (both runs under the same `--max-steps` cap), the
+    estimated seconds (iterations times the run's mean time per iteration), and, where
+    the run saved its chunk times, the measured seconds from the call to the end of the
+    chunk that reaches it (compilation included)."""
     out = []
     for n in sorted({r["n_points"] for r in rows if "energy_history" in r}):
         for energy in ("odt", "cvt"):
@@ -245,10 +256,21 @@ def time_to_quality(rows, tol=0.005):
                 h = np.asarray(r["energy_history"])
                 hit = np.flatnonzero(h <= best * (1 + tol))
                 it = int(hit[0]) if hit.size else None
-                # iterations x the run's mean time per iteration
+                # an estimate: iterations x the run's mean time per iteration
                 sec = None if it is None else it * r["converge_per_iteration_ms"] / 1e3
+                wall = {}
+                if "converge_chunk_end_s" in r:  # measured: the first chunk end at or past it
+                    ends = [
+                        s
+                        for s, k in zip(
+                            r["converge_chunk_end_s"], r["converge_chunk_end_steps"], strict=True
+                        )
+                        if it is not None and k >= it
+                    ]
+                    wall = dict(seconds_measured=ends[0] if ends else None)
                 out.append(
                     dict(
+                        **wall,
                         n_points=n,
                         energy=energy,
                         method=r["method"],
@@ -312,11 +334,29 @@ def main():
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     ap.add_argument("--tag", default="scale")
     ap.add_argument("--readme", action="store_true", help="rewrite the README section")
+    ap.add_argument(
+        "--table", action="store_true", help="only rewrite the --tag section from its results"
+    )
+    ap.add_argument(
+        "--compare",
+        nargs=2,
+        metavar=("BEFORE", "AFTER"),
+        help="only rewrite the --tag section: two saved results (names under --out) side by side",
+    )
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--mesh", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         return child(args)
+    if args.compare:
+        docs = []
+        for name in args.compare:
+            with open(os.path.join(args.out, f"{name}.json")) as fh:
+                docs.append(json.load(fh))
+        return write_readme_section(args.tag, compare_table(*docs))
+    if args.table:
+        with open(os.path.join(args.out, f"{args.tag}.json")) as fh:
+            return write_readme_section(args.tag, section(json.load(fh)))
     import diffmesh as dm
 
     kinds = [f"{e}:{m}" for e, m in METHODS]
@@ -353,19 +393,49 @@ def main():
         "python": platform.python_version(),
         "date": time.strftime("%Y-%m-%d"),
     }
+    doc = {"meta": meta, "rows": rows, "time_to_quality": ttq}
     with open(os.path.join(args.out, f"{args.tag}.json"), "w") as fh:
-        json.dump({"meta": meta, "rows": rows, "time_to_quality": ttq}, fh, indent=1)
-    text = [table(rows)]
+        json.dump(doc, fh, indent=1)
+    text = section(doc)
+    print(text)
+    if args.readme:
+        write_readme_section(args.tag, text)
+
+
+def section(doc: dict) -> str:
+    """The README section of a results file (benchmarks/README.md, between the markers of
+    its `--tag`): the date line, the table, the time-to-quality table, the N-slopes."""
+    meta, rows, ttq = doc["meta"], doc["rows"], doc["time_to_quality"]
+    stamp = (
+        f"Measured {meta['date']}, {meta['cpus']} CPUs ({meta['machine']}), "
+        f"Python {meta['python']}."
+    )
+    text = [stamp, "", table(rows)]
     if ttq:
+        measured = all("seconds_measured" in t for t in ttq)
         text.append("")
-        text.append("| N | energy | method | iterations to 0.5 % | seconds | result (iterations) |")
-        text.append("|---|---|---|---|---|---|")
+        text.append(
+            "| N | energy | method | iterations to within 0.5 % of the better final energy "
+            "(same cap) | est. s (iterations × mean s / iteration) | "
+            + (
+                "measured s (from the call to the end of that 10-iteration chunk, compile "
+                "included) | "
+                if measured
+                else ""
+            )
+            + "result (iterations) |"
+        )
+        text.append("|---|---|---|---|---|" + ("---|" if measured else "") + "---|")
         for t in ttq:
             sec = "not reached" if t["seconds"] is None else f"{t['seconds']:.2f}"
             its = "not reached" if t["iterations"] is None else t["iterations"]
+            wall = ""
+            if measured:
+                w = t["seconds_measured"]
+                wall = ("not reached" if w is None else f"{w:.2f}") + " | "
             text.append(
                 f"| {t['n_points']:,} | {t['energy']} | {t['method']} | {its} | "
-                f"{sec} | {t['converged']} ({t['total_iterations']}) |"
+                f"{sec} | {wall}{t['converged']} ({t['total_iterations']}) |"
             )
     # N-slope of the per-iteration cost per method (log-log fit over the sizes run)
     slopes = []
@@ -381,21 +451,35 @@ def main():
     if slopes:
         text.append("")
         text.append("Slope of log(ms / iteration) against log N: " + "; ".join(slopes) + ".")
-    text = "\n".join(text)
-    print(text)
-    if args.readme:
-        write_readme_section(args.tag, text, meta)
+    return "\n".join(text)
 
 
-def write_readme_section(tag, text, meta):
+def compare_table(before: dict, after: dict) -> str:
+    """Two results files of the same sizes and methods side by side (the README's loop
+    redesign table, `--compare BEFORE AFTER`)."""
+    lines = [
+        "| N | method | ms / it before | ms / it after | compile (s) before → after | "
+        "min angle before / after | N·E_CVT before / after | N_T·Q_ODT before / after |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    old = {(r["n_points"], r["energy"], r["method"]): r for r in before["rows"]}
+    for r in after["rows"]:
+        b = old[(r["n_points"], r["energy"], r["method"])]
+        lines.append(
+            f"| {r['n_points']:,} | {r['method']} ({r['energy']}) | "
+            f"{b['per_iteration_ms']:.2f} | {r['per_iteration_ms']:.2f} | "
+            f"{b['compile_s']:.1f} → {r['compile_s']:.1f} | "
+            f"{b['min_angle_deg']:.3f} / {r['min_angle_deg']:.3f} | "
+            f"{b['n_e_cvt']:.5f} / {r['n_e_cvt']:.5f} | {b['nt_q_odt']:.5f} / {r['nt_q_odt']:.5f} |"
+        )
+    return "\n".join(lines)
+
+
+def write_readme_section(tag, text):
     """Replace the `tag` section of benchmarks/README.md with the new tables."""
     from _readme import replace_section
 
-    stamp = (
-        f"Measured {meta['date']}, {meta['cpus']} CPUs ({meta['machine']}), "
-        f"Python {meta['python']}."
-    )
-    replace_section(tag, f"{stamp}\n\n{text}")
+    replace_section(tag, text)
 
 
 if __name__ == "__main__":

@@ -4,24 +4,53 @@ one call per problem.
 B jittered meshes of the unit square (same N, hence the same shapes), ODT value+grad
 and a full ODT optimisation (`Optimizer.solve`, L-BFGS) for each; throughput per mesh.
 
-Run:  python benchmarks/bench_vmap.py --n 2000 --batch 8
+Run:  python benchmarks/bench_vmap.py --n 2000 --batch 8 --readme
+      python benchmarks/bench_vmap.py --table   (only re-render the README table)
+
+Writes benchmarks/results/vmap.json (`--out` moves it).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import platform
 import time
 
-import equinox as eqx
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-import diffmesh as dm
+
+def table(doc: dict) -> str:
+    """The README table of a results file (benchmarks/README.md, "vmap" markers)."""
+    b = doc["batch"]
+    vg = doc["value_grad_loop_ms_per_mesh"] / doc["value_grad_vmap_ms_per_mesh"]
+    solve = doc["solve_loop_s_per_mesh"] / doc["solve_vmap_s_per_mesh"]
+    return "\n".join(
+        [
+            f"{b} jittered meshes of {doc['n']:,} vertices ({b} seeds), measured "
+            f"{doc['meta']['date']}, {doc['meta']['cpus']} CPUs:",
+            "",
+            f"| operation | one call per mesh | vmap over {b} | throughput gain |",
+            "|---|---|---|---|",
+            f"| ODT value+grad (ms per mesh) | {doc['value_grad_loop_ms_per_mesh']:.3f} | "
+            f"{doc['value_grad_vmap_ms_per_mesh']:.3f} | {vg:.2f}× |",
+            f"| `Optimizer.solve`, L-BFGS, {doc['steps']} steps (s per mesh) | "
+            f"{doc['solve_loop_s_per_mesh']:.3f} | {doc['solve_vmap_s_per_mesh']:.3f} | "
+            f"{solve:.2f}× |",
+        ]
+    )
+
+
+def write_readme(doc) -> None:
+    from _readme import replace_section
+
+    replace_section("vmap", table(doc))
 
 
 def timed(fn, repeats):
+    import jax
+
     jax.block_until_ready(fn())
     ts = []
     for _ in range(repeats):
@@ -37,7 +66,22 @@ def main():
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument(
+        "--out", default=os.path.join(os.path.dirname(__file__), "results", "vmap.json")
+    )
+    ap.add_argument("--table", action="store_true", help="only rewrite the README table")
+    ap.add_argument("--readme", action="store_true", help="rewrite the README table after")
     args = ap.parse_args()
+    if args.table:
+        with open(args.out) as fh:
+            return write_readme(json.load(fh))
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    import diffmesh as dm
+    from diffmesh.io import write_text_atomic
+
     meshes = [
         dm.initial_mesh(dm.unit_square(), args.n, kind="jittered", seed=s)
         for s in range(args.batch)
@@ -64,8 +108,21 @@ def main():
         "solve_loop_s_per_mesh": loop_s / args.batch,
         "solve_vmap_s_per_mesh": batched_s / args.batch,
         "steps": args.steps,
+        "repeats": args.repeats,
+        "meta": {
+            "machine": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "jax": jax.__version__,
+            "date": time.strftime("%Y-%m-%d"),
+        },
     }
     print(json.dumps(rows, indent=1))
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    write_text_atomic(args.out, json.dumps(rows, indent=1))
+    print(table(rows))
+    if args.readme:
+        write_readme(rows)
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
-"""ODT and CVT convergence: energy gap against iteration and wall time, per method, with
-and without flips (``000_6d9cd82716772d5f.txt`` "Basic algorithm"; Liu et al. 2009 for
+"""ODT and CVT convergence: energy gap against iteration and estimated time (iterations
+times the run's mean time per iteration, `time_per_iteration_s`), per method, with and
+without flips (``000_6d9cd82716772d5f.txt`` "Basic algorithm"; Liu et al. 2009 for
 L-BFGS on CVT)."""
 
 from __future__ import annotations

@@ -77,7 +77,9 @@ def fig_voronoi_density(smoke, force):
 
 
 def fig_convergence(smoke, force):
-    """Energy gap against iteration and wall time, log scale."""
+    """Energy gap against iteration and against estimated time, log scale. The time axis
+    is an estimate, iterations x the run's mean time per iteration after its first
+    (compiling) chunk: the results hold no per-iteration times."""
     c = get("convergence", smoke, force)
     plt = _pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(13, 9))
@@ -89,11 +91,13 @@ def fig_convergence(smoke, force):
             gap = (e - best) / best
             gap = np.where(gap > 0, gap, np.nan)  # the best run reaches 0: not drawable
             label = f"{r['method']} (flips: {r['flip']})"
-            t = np.arange(len(e)) * r["time_per_iteration_s"]
+            t = np.arange(len(e)) * r["time_per_iteration_s"]  # an estimate, not measured
             axes[row, 0].semilogy(gap, label=label)
             axes[row, 1].semilogy(t, gap, label=label)
         axes[row, 0].set_xlabel("iteration")
-        axes[row, 1].set_xlabel("wall time (s, after compilation)")
+        axes[row, 1].set_xlabel(
+            "est. time (s) = iteration × mean s / iteration (after compilation)"
+        )
         for ax in axes[row]:
             ax.set_ylabel("relative energy gap (E - E_best) / E_best")
             ax.set_title(f"{energy.upper()}, N = {c['n']}")

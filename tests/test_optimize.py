@@ -109,8 +109,35 @@ def test_density_concentrates_vertices_like_rho_to_the_half():
     right = np.sum(inner & (x > 0.6) & (x < 0.95))
     ratio = right / left
     # asymptotically rho^{1/2} = 4; a 400-vertex mesh after 200 Lloyd steps is far from
-    # that limit (measured 2.2): assert the concentration, not the limit
+    # that limit (measured 2.2): Lloyd moves mass across the front slowly, and at this N
+    # the 0.05 bands are one left-hand cell wide. This checks the direction only (the
+    # uniform start gives 1); the value is checked by the larger case below (-m slow)
     assert 1.8 < ratio < 4.5, ratio
+
+
+@pytest.mark.slow
+def test_density_ratio_near_rho_to_the_half_at_larger_n():
+    # the case above at N = 3000, run to convergence by L-BFGS (measured: successful after
+    # 406 iterations, 40 s on 2 cores), counted away from the front and the sides (bands
+    # of 0.1: 3.4 left-hand / 6.9 right-hand cell spacings). Theory: CVT density
+    # ~ rho^{d/(d+2)} = rho^{1/2}, a ratio of 4 in the limit. Finite N: ~70 cells cross
+    # each window's edge, so the counts (282 / 1091 measured) carry +-2 % each, and the
+    # front's and the sides' boundary layers lower the ratio (measured 3.80 / 3.87 / 3.90
+    # with bands of 0.05 / 0.1 / 0.15, rising towards 4). Window: 4 - 10 % to 4 + 5 %
+    rho = dm.TanhFront(normal=(1.0, 0.0), offset=0.5, width=0.02, low=1.0, high=16.0)
+    domain = dm.unit_square()
+    mesh = dm.initial_mesh(domain, 3000, kind="jittered", seed=2)
+    sol = dm.optimize(
+        mesh, "cvt", "lbfgs", max_steps=1500, domain=domain, rho=rho, rtol=1e-10, quad_degree=6
+    )
+    assert sol.result == dm.Result.SUCCESSFUL, sol.result_name
+    valid_history(sol)
+    x, y = np.asarray(sol.mesh.points).T
+    inner = (np.asarray(sol.mesh.vertex_kind) == K.INTERIOR) & (y > 0.1) & (y < 0.9)
+    left = np.sum(inner & (x > 0.1) & (x < 0.4))
+    right = np.sum(inner & (x > 0.6) & (x < 0.9))
+    ratio = right / left
+    assert 3.6 < ratio < 4.2, ratio
 
 
 def test_general_u_connectivity_is_dt_f():
