@@ -51,6 +51,10 @@ from ._flip import (
     flip_to_delaunay as flip_to_delaunay,
     is_illegal as is_illegal,
 )
+from ._free import (
+    free_site_mesh as free_site_mesh,
+    strip_ghosts as strip_ghosts,
+)
 from ._functions import (
     AbstractConvexFunction as AbstractConvexFunction,
     ConvexFunction as ConvexFunction,

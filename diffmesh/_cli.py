@@ -198,6 +198,11 @@ def cmd_run(args) -> int:
     _say(cfg, f"results written to {out}")
     if _interrupted(metrics):
         print(f"{_where(metrics, interrupts)}; partial results in {out}", file=sys.stderr)
+        if cfg.output.checkpoint_every is not None:
+            print(
+                f"resume: the same command with output_dir={out} output.resume=true",
+                file=sys.stderr,
+            )
         return 130
     if failed:
         print(f"run failed: {failed}", file=sys.stderr)

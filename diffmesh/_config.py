@@ -118,12 +118,17 @@ def solver_options(cfg: DictConfig) -> SolverOptions:
 @dataclass
 class OutputConfig:
     """`figures`: write PNGs; `quiet`: print nothing but errors; `progress`: a bar;
-    `overwrite`: write into an `output_dir` that already holds files (else refused)."""
+    `overwrite`: write into an `output_dir` that already holds files (else refused);
+    `checkpoint_every`: write `checkpoint.npz` into the output folder every this many
+    iterations (a multiple of `solver.chunk`) and on an interrupt; `resume`: continue the
+    run in `output_dir` from its `checkpoint.npz` (the same config otherwise)."""
 
     figures: bool = True
     quiet: bool = False
     progress: bool = True
     overwrite: bool = False
+    checkpoint_every: int | None = None
+    resume: bool = False
 
 
 @dataclass
@@ -243,6 +248,14 @@ def validate_config(cfg: DictConfig) -> None:
     positive("solver.chunk")
     positive("domain.n_sides", 3)
     s = cfg.solver
+    every = cfg.output.checkpoint_every
+    if every is not None:
+        positive("output.checkpoint_every")
+        if every % s.chunk:
+            raise ConfigError(
+                f"config key 'output.checkpoint_every' ({every}) must be a multiple of "
+                f"'solver.chunk' ({s.chunk}): checkpoints are written at chunk boundaries."
+            )
     solver_options(cfg)
     if s.method == "odt-fixed-point" and s.energy != "odt":
         raise ConfigError("config key 'solver.method': 'odt-fixed-point' needs solver.energy=odt.")

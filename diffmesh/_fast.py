@@ -111,6 +111,7 @@ def loop_metrics(
     triangles: Int[Array, "n_triangles 3"],
     displacement: Float[Array, " n_points"],
     rtol: float = 1e-12,
+    mask: Bool[Array, " n_triangles"] | None = None,
 ):
     """The per-iteration history metrics in one gather pass, no scatter.
 
@@ -120,6 +121,9 @@ def loop_metrics(
     - inverted count, as `count_inverted`;
     - $\\max_i |\\Delta p_i| / h_i$ with $h_i$ the shortest edge at $p_i$ (`local_spacing`):
       $\\max_i \\max_{e \\ni i} |\\Delta p_i|/\\ell_e$, taken over the two edges of each corner.
+
+    `mask`: optional triangles the min angle is taken over (the free-site ghosts'
+    triangles are left out); every triangle counts in the other two.
 
     **Returns:** `(min_angle_deg, n_inverted, max_relative_displacement)`.
     """
@@ -138,6 +142,8 @@ def loop_metrics(
         cross = ex[k] * ey[k - 1] - ey[k] * ex[k - 1]
         c = dot * jnp.abs(dot) / (dot * dot + cross * cross)
         best = c if best is None else jnp.maximum(best, c)
+    if mask is not None:
+        best = jnp.where(mask, best, -1.0)
     top = jnp.max(best)
     cos = jnp.sign(top) * jnp.sqrt(jnp.abs(top))
     min_angle = jnp.degrees(jnp.arccos(jnp.clip(cos, -1.0, 1.0)))

@@ -42,6 +42,9 @@ class VertexKind(enum.IntEnum):
     """A corner of the boundary; fixed."""
     FIXED = 3
     """Fixed by the user, or an end point of a constrained interior segment."""
+    GHOST = 4
+    """A far auxiliary vertex that carries the hull of free sites (`free_site_mesh`);
+    fixed, its cell misses the domain, and its triangles count in no quality metric."""
 
 
 _NEXT = np.array([1, 2, 0])

@@ -11,12 +11,14 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
 
 from ._boundary import constrain_displacement, project_points
 from ._energy._base import AbstractEnergy, autodiff_value_grad_update
 from ._flip import _count_illegal, _flip_loop
+from ._free import confine, restricted_triangles
 from ._functions import AbstractConvexFunction
-from ._mesh import Mesh
+from ._mesh import Mesh, VertexKind
 from ._metrics import count_inverted
 
 
@@ -26,7 +28,11 @@ class Problem(eqx.Module):
 
     `trace`: the sliding vertices are placed by the 1-D model of the boundary trace
     (`trace_targets`, between the method's steps) and held there by the method
-    (`fix_boundary` is then true)."""
+    (`fix_boundary` is then true).
+
+    `confine`: for free sites (`free_site_mesh`), the convex domain's edges
+    `(n_edges, 2, 2)`: every trial point of an interior vertex is moved into the closed
+    domain (`confine`), so no site leaves it; `None` otherwise."""
 
     energy: AbstractEnergy
     lift: AbstractConvexFunction
@@ -38,6 +44,7 @@ class Problem(eqx.Module):
     capacity: int = eqx.field(static=True)
     fast: bool = eqx.field(static=True)
     trace: bool = eqx.field(static=True, default=False)
+    confine: Float[Array, "n_edges 2 2"] | None = None
 
     def evaluate(self, mesh: Mesh, with_update: bool):
         """`(energy, projected gradient, fixed-point direction or None)` at the mesh's
@@ -63,7 +70,18 @@ class Problem(eqx.Module):
         return constrain_displacement(mesh, d, fix_boundary=self.fix_boundary)
 
     def project(self, mesh: Mesh, y, p0):
-        return project_points(mesh, y, p0, fix_boundary=self.fix_boundary)
+        p = project_points(mesh, y, p0, fix_boundary=self.fix_boundary)
+        if self.confine is None:
+            return p
+        site = (mesh.vertex_kind == VertexKind.INTERIOR)[:, None]
+        return jnp.where(site, confine(p, self.confine.astype(p.dtype)), p)
+
+    def quality_mask(self, mesh: Mesh) -> Bool[Array, " n_triangles"] | None:
+        """The triangles the quality metrics count: all (`None`), or for free sites the
+        restricted Delaunay triangles (`restricted_triangles`)."""
+        if self.confine is None:
+            return None
+        return restricted_triangles(mesh, self.confine.astype(mesh.points.dtype))
 
     def objective(self, y, mesh: Mesh):
         """The scaled energy at the $DT_u$ connectivity of the trial points `y`, for the

@@ -15,6 +15,7 @@ import jax
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
+from ._checkpoint import CHECKPOINT_NAME, checkpoints
 from ._config import build_convex, build_density, build_domain, solver_options
 from ._initial import initial_mesh
 from ._metrics import mesh_quality
@@ -101,24 +102,32 @@ def optimize(
     progress: Callable[[ProgressEvent], None] | None = None,
     stop: Callable[[], bool] | None = None,
     options=None,
+    checkpoint_every: int | None = None,
+    checkpoint_dir=None,
+    resume=False,
 ) -> tuple[Solution, bool]:
     """`diffmesh.optimize` with the CLI's progress events and a `stop()` asked between
-    chunks (`_solve.drive`: the same loop, compiled programs, reordering and timings).
+    chunks (`_solve.drive`: the same loop, compiled programs, reordering and timings),
+    and its checkpoints (`checkpoint_every`, `checkpoint_dir`, `resume`).
 
     **Returns:** `(solution, interrupted)`; an interrupted solution's `result` is the
     loop's provisional code (`MAX_STEPS_REACHED`).
     """
     if options is None:
         options = SolverOptions()
+    saving = dict(checkpoint_every=checkpoint_every, checkpoint_dir=checkpoint_dir, resume=resume)
+    resumed = checkpoints(**saving, chunk=chunk).resume
     # the warm start (SolverOptions.warm_start) runs first, without progress or stop:
-    # it is at most 100 iterations
-    mesh, options, stages = warm_start(mesh, energy, rho, u, domain, options)
+    # it is at most 100 iterations; a resumed run reads it from the checkpoint
+    origin = mesh
+    mesh, options, stages = warm_start(mesh, energy, rho, u, domain, options, resume=resumed)
     opt = make_optimizer(mesh, energy, method, rho=rho, u=u, domain=domain, options=options)
-    sol, interrupted = _drive_with_progress(opt, mesh, chunk, progress, stop)
+    saving.update(origin=origin, stages=stages)
+    sol, interrupted = _drive_with_progress(opt, mesh, chunk, progress, stop, saving)
     return with_stages(sol, stages, opt.method_name), interrupted
 
 
-def _drive_with_progress(opt, mesh, chunk, progress, stop):
+def _drive_with_progress(opt, mesh, chunk, progress, stop, saving):
     max_steps = opt.max_steps
 
     def tell(phase, carry):
@@ -130,12 +139,13 @@ def _drive_with_progress(opt, mesh, chunk, progress, stop):
         progress(ProgressEvent(phase, int(carry.k), max_steps, float(carry.energy), float(angle)))
 
     if progress is None:
-        return drive(opt, mesh, chunk=chunk, stop=stop)
+        return drive(opt, mesh, chunk=chunk, stop=stop, **saving)
     sol, interrupted = drive(
         opt,
         mesh,
         chunk=chunk,
         stop=stop,
+        **saving,
         on_compile=lambda: progress(ProgressEvent("compiling", 0, max_steps)),
         on_chunk=lambda c: None if bool(c.done) else tell("running", c),
     )
@@ -171,11 +181,22 @@ def run_experiment(
     optional callable asked after every chunk. When it returns true the run ends at that
     chunk boundary and writes what it reached: `mesh.vtu` (the last valid mesh),
     `history.csv` and `metrics.json` with `"result": "interrupted"` (no figures).
+    With `cfg.output.checkpoint_every` it also writes `checkpoint.npz` (every that many
+    iterations and at the interrupt); `cfg.output.resume` continues from the one in
+    `output_dir` (`optimize(resume=...)`) and writes the same files a run never
+    interrupted would.
 
     **Returns:** `(metrics dict, output folder)`.
     """
     out = Path(output_dir or cfg.output_dir or default_output_dir(cfg.name))
-    if out.is_dir() and any(out.iterdir()) and not cfg.output.overwrite:
+    every, resume = cfg.output.checkpoint_every, bool(cfg.output.resume)
+    if resume and not (out / CHECKPOINT_NAME).is_file():
+        raise ValueError(
+            f"output.resume=true continues the run in `output_dir` from its {CHECKPOINT_NAME}, "
+            f"but {str(out)!r} holds none: pass output_dir=<the interrupted run's folder> "
+            "(a run with output.checkpoint_every=K writes one)."
+        )
+    if not resume and out.is_dir() and any(out.iterdir()) and not cfg.output.overwrite:
         raise ValueError(
             f"`output_dir` {str(out)!r} is not empty: choose another folder or pass "
             "output.overwrite=true (its files would be replaced)."
@@ -197,6 +218,9 @@ def run_experiment(
         progress=progress,
         stop=stop,
         options=solver_options(cfg),
+        checkpoint_every=every,
+        checkpoint_dir=out if every is not None else None,
+        resume=out / CHECKPOINT_NAME if resume else False,
     )
     h = sol.history
     quality = mesh_quality(sol.mesh)

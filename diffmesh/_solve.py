@@ -21,6 +21,7 @@ benchmarks/README.md.
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from collections.abc import Callable
 
@@ -29,12 +30,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _checkpoint
 from ._boundary import local_spacing, trace_targets
+from ._checkpoint import checkpoints
 from ._domain import Polygon
 from ._dtype import rounding_floor
 from ._energy._base import AbstractEnergy, CVTEnergy, ODTEnergy
 from ._fast import loop_metrics
 from ._flip import DEFAULT_RTOL, default_capacity
+from ._free import check_free_sites, free_site_mesh, has_ghosts, is_free_site_start
 from ._functions import SquaredNorm
 from ._geometry import signed_areas
 from ._mesh import Mesh, VertexKind, restore_order, spatial_order
@@ -51,6 +55,7 @@ from ._problem import Problem
 from ._safeguarded import RULES as SAFEGUARDED_RULES, Safeguarded
 from ._search import FeasibleBacktracking, hold_blocking
 from ._solution import HISTORY_KEYS, Result, Solution
+from ._voronoi import halfplanes
 
 
 __all__ = [
@@ -123,7 +128,12 @@ class Optimizer(eqx.Module):
         dtype = mesh.points.dtype
         evaluation = self.problem.evaluate(mesh, with_update=self.method.needs_update)
         e, g, _ = evaluation
-        ang, n_inv, _ = loop_metrics(mesh.points, mesh.triangles, jnp.zeros(mesh.n_points, dtype))
+        ang, n_inv, _ = loop_metrics(
+            mesh.points,
+            mesh.triangles,
+            jnp.zeros(mesh.n_points, dtype),
+            mask=self.problem.quality_mask(mesh),
+        )
         hist = {key: jnp.zeros(self.max_steps + 1, dtype=dtype) for key in HISTORY_KEYS}
         hist = _record(
             hist,
@@ -190,7 +200,9 @@ class Optimizer(eqx.Module):
         mesh, e, n_flips, alpha = s.mesh, s.energy, s.n_flips + placed, s.alpha
         gn = jnp.max(jnp.abs(s.gradient))
         disp = jnp.linalg.norm(mesh.points - old, axis=-1)
-        ang, n_inv, max_disp = loop_metrics(mesh.points, mesh.triangles, disp)
+        ang, n_inv, max_disp = loop_metrics(
+            mesh.points, mesh.triangles, disp, mask=self.problem.quality_mask(mesh)
+        )
         # moves at the rounding level are not progress (float32 projections)
         moved = max_disp > rounding_floor(mesh.points.dtype, 16.0)
         finite = jnp.isfinite(e)
@@ -297,6 +309,29 @@ def _energy_by_name(energy, rho, u, domain, options: SolverOptions):
     raise ValueError(f"`energy` must be 'odt', 'cvt' or an AbstractEnergy, got {energy!r}.")
 
 
+def _free_site_domain(energy, domain):
+    """The convex domain of a free-site run (a mesh with ghosts): `domain`, or the one
+    of a `CVTEnergy` given with it."""
+    if not isinstance(energy, CVTEnergy) or energy.edges is None:
+        raise ValueError(
+            "`mesh` has ghost vertices (free sites, `free_site_mesh`): it needs the CVT "
+            "energy with a convex `domain`."
+        )
+    if domain is None:
+        raise ValueError("`domain`: a free-site mesh (with ghost vertices) needs its domain.")
+    return domain
+
+
+def _free_site_start(mesh: Mesh, energy, domain) -> Mesh:
+    """`mesh` with ghosts added (`free_site_mesh`) when it is a triangulation of free
+    sites in the convex `domain` and the energy is CVT; `mesh` itself otherwise."""
+    named = isinstance(energy, str) and energy == "cvt"
+    cvt = named or (isinstance(energy, CVTEnergy) and energy.edges is not None)
+    if not (cvt and is_free_site_start(mesh, domain)):
+        return mesh
+    return free_site_mesh(np.asarray(mesh.points), domain, dtype=mesh.points.dtype)
+
+
 def make_optimizer(
     mesh: Mesh,
     energy="odt",
@@ -339,20 +374,30 @@ def make_optimizer(
             "the Delaunay triangulation, so the mesh must be flipped to Delaunay."
         )
     rule = options.boundary_rule
-    if domain is not None:
-        # re-tag against the domain: raises when the mesh does not match it
-        Mesh.from_arrays(np.asarray(mesh.points), np.asarray(mesh.triangles), domain=domain)
+    free = has_ghosts(mesh)
+    if free:
+        domain = _free_site_domain(energy, domain)
+        check_free_sites(mesh, domain)
+        # no vertex slides: the sites are interior, the ghosts fixed
+        rule = "fixed"
+        n_sites = int(np.sum(np.asarray(mesh.vertex_kind) != VertexKind.GHOST))
+        scale = 2.0 * domain.area / n_sites
+    else:
+        if domain is not None:
+            # re-tag against the domain: raises when the mesh does not match it
+            Mesh.from_arrays(np.asarray(mesh.points), np.asarray(mesh.triangles), domain=domain)
+        area = jnp.sum(jnp.abs(signed_areas(mesh.points, mesh.triangles)))
+        scale = float(2.0 * area / mesh.n_points)
     energy.validate(mesh)
     energy = energy.for_mesh(mesh)
     problem = Problem(
         energy=energy,
         lift=energy.lift,
-        scale=float(
-            2.0 * jnp.sum(jnp.abs(signed_areas(mesh.points, mesh.triangles))) / mesh.n_points
-        ),
+        scale=scale,
         flip_rtol=DEFAULT_RTOL,
         fix_boundary=rule != "slide",
         trace=rule == "trace",
+        confine=jnp.asarray(halfplanes(domain)) if free else None,
         flip=options.flip,
         flip_every=options.flip_every,
         capacity=(
@@ -393,6 +438,9 @@ def optimize(
     progress: Callable[[int, float], None] | None = None,
     stop: Callable[[], bool] | None = None,
     reorder: bool | None = None,
+    checkpoint_every: int | None = None,
+    checkpoint_dir: str | os.PathLike | None = None,
+    resume: bool | str | os.PathLike = False,
     options: SolverOptions | None = None,
     **kwargs,
 ) -> Solution:
@@ -408,7 +456,12 @@ def optimize(
       `"lbfgs"`, `"bfgs"`, `"nonlinear-cg"` or `"gradient-descent"` (optimistix
       minimisers stepped through `init`/`step`).
     - `rho`, `u`: density and convex function of the energy when it is given by name.
-    - `domain`: the `Polygon`; the mesh's boundary must lie on it.
+    - `domain`: the `Polygon`; the mesh's boundary must lie on it. Exception, **free
+      sites**: for `"cvt"` in a convex domain, a mesh whose points are all inside the
+      domain and whose boundary is not on it (`delaunay(points)` of a point set) is a
+      set of sites that all move freely, with cells clipped to the domain: ghost
+      vertices are added (`free_site_mesh`), and `Solution.mesh` keeps them after the
+      sites (`strip_ghosts` drops them).
     - `chunk`: iterations per compiled call (progress granularity; default all).
     - `progress`: optional callback `progress(n_steps, energy)` after each chunk.
     - `stop`: optional callable asked before each chunk after the first; when it returns
@@ -418,6 +471,17 @@ def optimize(
       N) and number them back in the returned mesh. Default (`None`): on for energies
       whose values do not depend on the numbering (`energy.order_invariant`: ODT, CVT);
       off for others, which may hold per-vertex data.
+    - `checkpoint_every`: write the whole loop state to `checkpoint_dir/checkpoint.npz`
+      every this many iterations, and when `stop` ends the run (a temporary file
+      renamed into place, never half-written). Chunks end at its multiples: `chunk`
+      defaults to it, and a `chunk` that does not divide it is refused.
+    - `checkpoint_dir`: the folder of the checkpoint (made if missing; with `resume` a
+      path and `checkpoint_every`, it defaults to the resumed checkpoint's folder).
+    - `resume`: `True` (`checkpoint_dir/checkpoint.npz`) or the path of a checkpoint
+      (or of its folder): go on from it, to the same mesh, history and result as a run
+      never interrupted (the times add up). It must be this run's (same mesh, energy,
+      method and options; `ValueError` naming what differs). A warm start belongs to
+      the checkpoint: it is not run again, its mesh and record come from the file.
     - `options` (a `SolverOptions`), or its fields as keywords: `max_steps`, `flip`,
       `flip_every`, `boundary`, `fix_boundary`, `memory`, `safety`, `rtol`, `gtol`,
       `xtol`, `quad_degree`, `max_degree`, `capacity`, `fast`, `warm_start`,
@@ -430,9 +494,13 @@ def optimize(
     if options is None:
         options = SolverOptions.from_kwargs(**kwargs)
         kwargs = {}
-    stages = None
+    resumed = checkpoints(checkpoint_every, checkpoint_dir, resume, chunk).resume
+    mesh = _free_site_start(mesh, energy, domain)
+    origin, stages = mesh, None
     if isinstance(options, SolverOptions):
-        mesh, options, stages = warm_start(mesh, energy, rho, u, domain, options, reorder)
+        mesh, options, stages = warm_start(
+            mesh, energy, rho, u, domain, options, reorder, resume=resumed
+        )
     opt = make_optimizer(
         mesh, energy, method, rho=rho, u=u, domain=domain, options=options, **kwargs
     )
@@ -443,6 +511,11 @@ def optimize(
         chunk=chunk,
         stop=stop,
         on_chunk=None if progress is None else lambda c: progress(int(c.k), float(c.energy)),
+        checkpoint_every=checkpoint_every,
+        checkpoint_dir=checkpoint_dir,
+        resume=resume,
+        origin=origin,
+        stages=stages,
     )[0]
     return with_stages(sol, stages, opt.method_name)
 
@@ -464,14 +537,16 @@ def with_stages(sol: Solution, stages, method_name: str) -> Solution:
     )
 
 
-def warm_start(mesh, energy, rho, u, domain, options: SolverOptions, reorder=None):
+def warm_start(mesh, energy, rho, u, domain, options: SolverOptions, reorder=None, resume=None):
     """Run the warm start that `options` asks for (`SolverOptions.warm_start`):
     `(mesh after it, options for the method with warm_start resolved, stage records or
-    None)`."""
+    None)`. With `resume` (a checkpoint file) the warm start is not run again: its mesh
+    and record are the checkpoint's (`ValueError` naming `resume` when the checkpoint's
+    run started from another mesh or had another warm start)."""
     options = _resolve_warm_start(options, energy, u, mesh.n_points)
     if options.warm_start == 0:
         return mesh, options, None
-    mesh, record = _lloyd_warm_start(mesh, energy, rho, domain, options, reorder)
+    mesh, record = _lloyd_warm_start(mesh, energy, rho, domain, options, reorder, resume)
     return mesh, options, (record,)
 
 
@@ -498,9 +573,9 @@ def _resolve_warm_start(options: SolverOptions, energy, u, n_points: int) -> Sol
     return dataclasses.replace(options, warm_start=warm)
 
 
-def _lloyd_warm_start(mesh, energy, rho, domain, options, reorder):
+def _lloyd_warm_start(mesh, energy, rho, domain, options, reorder, resume=None):
     """`options.warm_start` Lloyd iterations for an ODT run, with its density and
-    boundary rule: `(mesh, stage record)`."""
+    boundary rule: `(mesh, stage record)`; read from the checkpoint `resume` when given."""
     own = default_method(energy) if isinstance(energy, str | AbstractEnergy) else None
     if own != "odt-fixed-point":
         raise OptionError("warm_start", "`warm_start` applies to the ODT energy only.")
@@ -509,6 +584,8 @@ def _lloyd_warm_start(mesh, energy, rho, domain, options, reorder):
     lloyd = dataclasses.replace(options, max_steps=options.warm_start, warm_start=0)
     cvt = _energy_by_name("cvt", rho, None, domain, lloyd)
     how = options.warm_start_method
+    if resume is not None:
+        return _resumed_warm_start(resume, mesh, options, f"{how} (cvt) warm start")
     sol = optimize(mesh, cvt, how, domain=domain, reorder=reorder, options=lloyd)
     record = dict(
         stage=f"{how} (cvt) warm start",
@@ -520,6 +597,32 @@ def _lloyd_warm_start(mesh, energy, rho, domain, options, reorder):
     return sol.mesh, record
 
 
+def _resumed_warm_start(path, mesh, options, stage: str):
+    """The warm start that the checkpoint at `path` recorded, in place of running it
+    again: `(mesh after it, stage record)`. It must be this run's: from the same `mesh`,
+    with the same method (`stage`), and `options.warm_start` steps or fewer that met a
+    tolerance."""
+    saved = _checkpoint.load(path)
+    if saved.fingerprint.get("mesh") != _checkpoint.mesh_digest(mesh):
+        raise ValueError(
+            f"`resume`: the checkpoint {str(path)!r} belongs to a different run; what "
+            "differs: the starting mesh."
+        )
+    record = saved.stages[-1] if saved.stages else None
+    w = options.warm_start
+    same = record is not None and record["stage"] == stage
+    if same:
+        n, early = record["n_steps"], record["result"] != Result.MAX_STEPS_REACHED.name.lower()
+        same = n == w or (n < w and early)
+    if not same:
+        had = "none" if record is None else "{stage!r}: {n_steps} steps, {result}".format(**record)
+        raise ValueError(
+            f"`resume`: the checkpoint {str(path)!r} belongs to a different run; what "
+            f"differs: the warm start ({had} in the checkpoint, {w} steps of {stage!r} here)."
+        )
+    return _checkpoint.start_mesh(saved, mesh), record
+
+
 def drive(
     opt: Optimizer,
     mesh: Mesh,
@@ -529,6 +632,11 @@ def drive(
     stop: Callable[[], bool] | None = None,
     on_compile: Callable[[], None] | None = None,
     on_chunk: Callable[[LoopState], None] | None = None,
+    checkpoint_every: int | None = None,
+    checkpoint_dir: str | os.PathLike | None = None,
+    resume: bool | str | os.PathLike = False,
+    origin: Mesh | None = None,
+    stages: tuple | None = None,
 ) -> tuple[Solution, bool]:
     """Run an `Optimizer` on the host chunk by chunk (the loop of `optimize`).
 
@@ -536,14 +644,21 @@ def drive(
     every chunk, and `stop()` before every chunk but the first: when it returns true the
     run ends there with the last valid mesh and the history so far.
 
+    `checkpoint_every`, `checkpoint_dir` and `resume` are `optimize`'s (`_checkpoint.py`:
+    chunks end at multiples of `chunk`, which defaults to `checkpoint_every`). `origin`
+    (default `mesh`) is the mesh the run started from before a warm start, and `stages`
+    the warm start's records: both go into the checkpoint's fingerprint, and `stages`
+    into the file, for `warm_start(..., resume=...)` to hand back.
+
     **Returns:** `(solution, stopped)`; a stopped solution's `result` is the loop's
-    provisional code (`MAX_STEPS_REACHED`).
+    provisional code (`MAX_STEPS_REACHED`). A resumed solution's times include the
+    checkpointed run's.
     """
+    ck = checkpoints(checkpoint_every, checkpoint_dir, resume, chunk)
+    if chunk is None and ck.every is not None:
+        chunk = ck.every
     if reorder is None:
         reorder = opt.energy.order_invariant
-    order = None
-    if reorder:
-        mesh, order = spatial_order(mesh)
     max_steps = opt.max_steps
     # without a chunk the first call is one iteration, so that `compile_time_s` is the
     # compilation plus one iteration rather than the whole run
@@ -554,24 +669,70 @@ def drive(
         raise ValueError(f"`chunk` must be a positive integer, got {chunk!r}.")
     else:
         first = min(chunk, max_steps)
+    start, order, carry, fp = mesh, None, None, None
+    past_wall = past_compile = 0.0
+    if ck.path is not None or ck.resume is not None:
+        fp = _checkpoint.fingerprint(
+            opt, mesh if origin is None else origin, reorder=reorder, stages=stages
+        )
+    if ck.resume is not None:
+        saved = _checkpoint.load(ck.resume)
+        _checkpoint.check_fingerprint(ck.resume, saved.fingerprint, fp)
+        template = eqx.filter_eval_shape(opt.init, mesh)
+        fp = dict(fp, state=_checkpoint.state_digest(template))
+        _checkpoint.check_fingerprint(ck.resume, saved.fingerprint, fp)
+        carry, order = _checkpoint.restore(saved, template), saved.order
+        past_wall, past_compile = saved.wall_time_s, saved.compile_time_s
+    elif reorder:
+        mesh, order = spatial_order(mesh)
     if on_compile is not None:
         on_compile()
     t0 = time.perf_counter()
-    carry = jax.block_until_ready(_jit_init(opt, mesh))
+    if carry is None:
+        carry = jax.block_until_ready(_jit_init(opt, mesh))
+    else:
+        # a resumed carry: chunks end at multiples of `chunk` again
+        first = min((int(carry.k) // chunk + 1) * chunk, max_steps)
     carry = jax.block_until_ready(_jit_run(opt, carry, jnp.int32(first)))
     compile_and_first = time.perf_counter() - t0
     t1 = time.perf_counter()
+    saved_at = None
+
+    def checkpoint(carry, now=False):
+        # at multiples of `checkpoint_every` (or `now`, when stopped), never when done
+        nonlocal fp, saved_at
+        k = int(carry.k)
+        if ck.path is None or bool(carry.done) or k == saved_at or (k % ck.every and not now):
+            return
+        if "state" not in fp:
+            fp = dict(fp, state=_checkpoint.state_digest(carry))
+        _checkpoint.save(
+            ck.path,
+            carry,
+            start=start,
+            order=order,
+            fingerprint=fp,
+            wall_time_s=past_wall + compile_and_first + (time.perf_counter() - t1),
+            compile_time_s=past_compile + compile_and_first,
+            stages=stages,
+        )
+        saved_at = k
+
     stopped = False
+    checkpoint(carry)
     if on_chunk is not None:
         on_chunk(carry)
     while not bool(carry.done):
         if stop is not None and stop():
             stopped = True
+            checkpoint(carry, now=True)
             break
-        carry = jax.block_until_ready(_jit_run(opt, carry, jnp.int32(int(carry.k) + chunk)))
+        target = (int(carry.k) // chunk + 1) * chunk
+        carry = jax.block_until_ready(_jit_run(opt, carry, jnp.int32(target)))
+        checkpoint(carry)
         if on_chunk is not None:
             on_chunk(carry)
-    wall = compile_and_first + (time.perf_counter() - t1)
+    wall = past_wall + compile_and_first + (time.perf_counter() - t1)
     n = int(carry.k)
     hist = {k: np.asarray(v[: n + 1]) for k, v in carry.history.items()}
     final = carry.mesh if order is None else restore_order(carry.mesh, order)
@@ -581,6 +742,6 @@ def drive(
         n_steps=n,
         history=hist,
         wall_time_s=wall,
-        compile_time_s=compile_and_first,
+        compile_time_s=past_compile + compile_and_first,
     )
     return sol, stopped

@@ -28,6 +28,13 @@ from ._flip import (
     DEFAULT_RTOL as DEFAULT_RTOL,
     flip_to_delaunay_reference as flip_to_delaunay_reference,
 )
+from ._free import (
+    check_free_sites as check_free_sites,
+    confine as confine,
+    ghost_points as ghost_points,
+    has_ghosts as has_ghosts,
+    restricted_triangles as restricted_triangles,
+)
 from ._implicit import jaxopt_minimize as jaxopt_minimize
 from ._methods import (
     AbstractMethod as AbstractMethod,

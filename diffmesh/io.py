@@ -8,6 +8,7 @@ import os
 import tempfile
 from pathlib import Path
 
+import jax.numpy as jnp
 import meshio
 import numpy as np
 
@@ -53,9 +54,22 @@ def read_mesh(path: str | os.PathLike, *, domain=None) -> Mesh:
     else:
         kind = m.point_data.get("vertex_kind")
     fixed = None
+    ghost = None
     if kind is not None and domain is None:
-        fixed = np.flatnonzero(np.asarray(kind).astype(np.int64).reshape(-1) == VertexKind.FIXED)
+        kind = np.asarray(kind).astype(np.int64).reshape(-1)
+        fixed = np.flatnonzero(kind == VertexKind.FIXED)
+        ghost = kind == VertexKind.GHOST
     mesh = Mesh.from_arrays(pts, triangles, domain=domain, fixed=fixed)
+    if ghost is not None and ghost.any():
+        # a free-site mesh (`free_site_mesh`): its hull vertices are the ghosts again
+        k = np.asarray(mesh.vertex_kind).copy()
+        seg = np.asarray(mesh.vertex_segment).copy()
+        k[ghost], seg[ghost] = VertexKind.GHOST, -1
+        mesh = mesh.replace(
+            vertex_kind=jnp.asarray(k, dtype=jnp.int32),
+            vertex_segment=jnp.asarray(seg, dtype=jnp.int32),
+            segments=jnp.zeros((0, 2, 2), dtype=mesh.points.dtype),
+        )
     return mesh
 
 

@@ -276,3 +276,46 @@ def triangles_of(mesh):
 
 def permutations3():
     return list(itertools.permutations(range(3)))
+
+
+def clipped_voronoi_moments(sites, vertices):
+    """Mass, centroid and $\\int |x - p_i|^2$ of each cell $V_i \\cap \\Omega$ for sites in
+    the convex polygon `vertices` (CCW), by scipy's Voronoi of the sites and their
+    mirror images across every edge line, independent of diffmesh.
+
+    For $q \\in \\Omega$ a mirror image $p'$ of a site $p$ is never nearer than $p$
+    ($q$ and $p$ are on the same side of the mirror line), and for $q \\notin \\Omega$,
+    across an edge line, the mirror of its nearest site across that line is nearer: so
+    a site's cell in the augmented diagram is exactly $V_i \\cap \\Omega$.
+    """
+    import scipy.spatial
+
+    p = np.asarray(sites, dtype=np.float64)
+    v = np.asarray(vertices, dtype=np.float64)
+    a, b = v, np.roll(v, -1, axis=0)
+    mirrors = []
+    for s, e in zip(a, b, strict=True):
+        t = (e - s) / np.linalg.norm(e - s)
+        w = p - s
+        mirrors.append(s + 2.0 * (w @ t)[:, None] * t - w)
+    vor = scipy.spatial.Voronoi(np.vstack([p, *mirrors]))
+    n = p.shape[0]
+    mass, centroid, second = np.zeros(n), np.zeros((n, 2)), np.zeros(n)
+    for i in range(n):
+        reg = vor.regions[vor.point_region[i]]
+        assert -1 not in reg, "a site's augmented cell is unbounded"
+        q = vor.vertices[reg] - p[i]  # relative to the site
+        ang = np.arctan2(q[:, 1], q[:, 0])
+        q = q[np.argsort(ang)]
+        x0, y0 = q[:, 0], q[:, 1]
+        x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+        c = x0 * y1 - x1 * y0
+        area = 0.5 * c.sum()
+        mx = (c * (x0 + x1)).sum() / 6.0
+        my = (c * (y0 + y1)).sum() / 6.0
+        ixx = (c * (x0 * x0 + x0 * x1 + x1 * x1)).sum() / 12.0
+        iyy = (c * (y0 * y0 + y0 * y1 + y1 * y1)).sum() / 12.0
+        mass[i] = area
+        centroid[i] = p[i] + np.array([mx, my]) / area
+        second[i] = ixx + iyy
+    return mass, centroid, second

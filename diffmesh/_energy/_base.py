@@ -435,8 +435,9 @@ class CVTEnergy(AbstractEnergy):
         covered = float(self._covered_area(mesh.points, mesh))
         n_clipped = int(self.clipped_count(mesh))
         cap = self._capacity(mesh)
+        covers = bool(self._covers(covered, mesh.points.dtype, mesh))
         if self.algorithm == "auto":
-            if self._covers(covered, mesh.points.dtype) and n_clipped <= cap:
+            if covers and n_clipped <= cap:
                 return
             top = int(np.bincount(np.asarray(mesh.triangles).reshape(-1)).max())
             if top > self.max_degree:
@@ -446,7 +447,7 @@ class CVTEnergy(AbstractEnergy):
                     "mesh does not cover the domain); pass a larger `max_degree`."
                 )
             return
-        if not self._covers(covered, mesh.points.dtype):
+        if not covers:
             raise ValueError(
                 f"`mesh` covers an area of {covered:.12g}, not the domain's "
                 f"{self.domain_area:.12g}: CVTEnergy(algorithm='fan') needs the mesh boundary "
@@ -477,16 +478,20 @@ class CVTEnergy(AbstractEnergy):
         pts = for_predicates(jax.lax.stop_gradient(points))
         return jnp.sum(signed_areas(pts, mesh.triangles))
 
-    def _covers(self, covered, dtype=jnp.float64):
+    def _covers(self, covered, dtype, mesh: Mesh):
         # float32 boundary coordinates are off the domain by their rounding
         tol = max(1e-9, rounding_floor(dtype, 64.0))
-        return jnp.abs(covered - self.domain_area) <= tol * self.domain_area
+        on_boundary = jnp.abs(covered - self.domain_area) <= tol * self.domain_area
+        # a free-site mesh: its fixed ghosts hold the domain by construction
+        # (`_free.check_free_sites`), and their cells miss it
+        return on_boundary | jnp.any(mesh.vertex_kind == VertexKind.GHOST)
 
     def _fan_ok(self, points, mesh, n_clipped):
         """Whether the fan algorithm's moments are exact: at most `clip_capacity` clipped
-        triangles, and the mesh covers $\\Omega$."""
+        triangles, and the mesh covers $\\Omega$ (its boundary on $\\partial\\Omega$, or
+        ghost vertices around it: `free_site_mesh`)."""
         covered = self._covered_area(points, mesh)
-        return (n_clipped <= self._capacity(mesh)) & self._covers(covered, points.dtype)
+        return (n_clipped <= self._capacity(mesh)) & self._covers(covered, points.dtype, mesh)
 
 
 CVT_ALGORITHMS = ("auto", "fan", "polygon")
