@@ -51,6 +51,9 @@ RENDERED = {
     "million": lambda: _module("bench_million").table(_load("million_odt-fixed-point.json")),
     "generate": lambda: _module("bench_generate").table(_load("generate.json")),
     "quality": lambda: _module("bench_quality").table(_load("quality.json")),
+    "time_to_quality_peers": lambda: _module("bench_time_to_quality").table(
+        _load("time_to_quality.json")
+    ),
 }
 NOT_BACKED = "Not backed by a results file"
 

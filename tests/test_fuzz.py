@@ -99,3 +99,59 @@ def test_bad_config_overrides_are_refused_with_the_key(key, value):
         load_config(None, [f"{key}={value}"])
     except ValueError as e:
         assert key.split(".")[0] in str(e) or key in str(e)
+
+
+def _files_under(path):
+    import os
+
+    return (
+        [os.path.join(r, f) for r, _, fs in os.walk(path) for f in fs]
+        if os.path.exists(path)
+        else []
+    )
+
+
+@settings(**SETTINGS)
+@given(
+    items=st.lists(
+        st.tuples(
+            st.sampled_from(_KEYS),
+            st.sampled_from(
+                ["-1", "0", "abc", "1e309", "nan", "true", "[1,2]", "{a: 1}", "", "2.5"]
+            ),
+        ),
+        min_size=1,
+        max_size=3,
+    ),
+    yaml=st.one_of(st.none(), st.text(max_size=40)),
+)
+def test_cli_refuses_bad_configs_with_exit_2_and_writes_nothing(
+    items, yaml, tmp_path_factory, capsys
+):
+    """The CLI end to end: a config that `load_config` refuses (a YAML file of random text
+    and random overrides) exits 2 naming the problem, with no traceback, and leaves no
+    file in `output_dir` (nothing half-written)."""
+    from diffmesh._cli import main
+
+    base = tmp_path_factory.mktemp("cli")
+    overrides = [f"{k}={v}" for k, v in items]
+    args = ["run"]
+    path = None
+    if yaml is not None:
+        path = base / "config.yaml"
+        path.write_text(yaml)
+        args.append(str(path))
+    out = base / "out"
+    overrides.append(f"output_dir={out}")
+    try:
+        load_config(path, overrides)
+    except ValueError:
+        pass
+    else:
+        return  # a valid config would start a run: not this test's business
+    capsys.readouterr()
+    code = main(args + overrides)
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.startswith("config error:") and "Traceback" not in err, err
+    assert _files_under(out) == []

@@ -1,0 +1,363 @@
+"""Benchmark: seconds to a quality target, ours and two peers, from issue 12's random start.
+
+The start (`bench_quality.issue_start`): 4 sqrt(N) evenly spaced boundary points on the
+unit square, the rest uniform, scipy's Delaunay. The target (issue 12): N E_CVT <= 0.1650
+for the CVT methods, N_T Q_ODT <= 0.600 for the ODT ones, each with a min angle >= 30
+degrees; N E_CVT with cells clipped to the square.
+
+- **ours**: `dm.optimize` with its defaults (`--max-steps` iterations of the method, plus
+  the automatic ODT warm start), one compiled call per iteration (`chunk=1`; the host
+  round trip per call is counted against us). The first iteration at quality comes from
+  the history; its time is measured: the wall clock from the call of `optimize` to the
+  end of that iteration's call, so it includes validation, the warm start and every
+  compilation. "compile excluded" subtracts the `compile_time_s` of each stage (its
+  compilation plus one iteration) and adds that one iteration back at the stage's
+  median measured iteration time.
+- **CGAL** `lloyd_optimize_mesh_2` (Python bindings, `pip install -e ".[bench]"`) on the
+  constrained Delaunay triangulation of the same points with the square's sides as
+  constraints (CGAL keeps their vertices fixed), convergence and freeze bounds off. It
+  runs in calls of a few iterations (Lloyd has no memory, so k calls of one iteration are
+  k iterations), checked after each call at 1..10, 12, 15, 20, 25, 30, 40, ... iterations:
+  the first check at quality is an upper bound of the iterations; the seconds are the sum
+  of the measured calls up to it. The triangulation's construction is not counted.
+  CGAL's Lloyd weights the cells by a density from its sizing field (measured here: from
+  the random start at N = 2000 it levels off at N E 0.2017 after 60 iterations, against
+  0.1723 for ours), so it keeps much of the start's non-uniform spacing and is not
+  expected to reach the uniform target; its row shows what it reaches.
+- **NumPy Jacobi ODT**, the optimesh algorithm: every interior vertex at once to the
+  area-weighted mean of its triangles' circumcenters (`odt_update`'s formula for
+  uniform rho, ``002_37b963742fc69a97.txt`` §4), circumcenters outside the square moved
+  onto it (iFEM's rule for obtuse boundary triangles), then scipy's Delaunay of the new
+  points; boundary points fixed. The seconds are the measured sum of the updates and
+  re-triangulations (the quality checks between them are not counted).
+
+Run:  python benchmarks/bench_time_to_quality.py --sizes 10000 100000 --seeds 0
+Writes benchmarks/results/time_to_quality.json and the table in benchmarks/README.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+import scipy.spatial
+
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+from bench_quality import issue_start  # noqa: E402
+
+import diffmesh as dm  # noqa: E402
+
+
+TARGET = {"cvt": 0.1650, "odt": 0.600}
+MIN_ANGLE = 30.0
+OURS = [("odt", "odt-fixed-point"), ("odt", "lbfgs"), ("cvt", "cvt-lloyd"), ("cvt", "lbfgs")]
+CHECKS = [*range(1, 11), 12, 15, 20, 25, 30, 40, 50, 60, 80, 100, 120, 150, 200, 250, 300]
+
+
+def _min_angles(p, t):
+    """Each triangle's smallest angle in degrees (NumPy)."""
+    a, b, c = p[t[:, 0]], p[t[:, 1]], p[t[:, 2]]
+
+    def ang(u, v, w):
+        x, y = v - u, w - u
+        cos = np.sum(x * y, 1) / (np.linalg.norm(x, axis=1) * np.linalg.norm(y, axis=1))
+        return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+    return np.minimum(np.minimum(ang(a, b, c), ang(b, c, a)), ang(c, a, b))
+
+
+def _ntq(p, t):
+    """N_T Q_ODT for u = |x|^2, uniform rho: Q = sum |tau| sum l^2 / 12."""
+    a, b, c = p[t[:, 0]], p[t[:, 1]], p[t[:, 2]]
+    area = 0.5 * np.abs((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
+    l2 = np.sum((b - a) ** 2, 1) + np.sum((c - b) ** 2, 1) + np.sum((a - c) ** 2, 1)
+    return t.shape[0] * float(np.sum(area * l2) / 12.0)
+
+
+def ours(start, energy, method, max_steps):
+    sq = dm.unit_square()
+    ends = []
+    t0 = time.perf_counter()
+    sol = dm.optimize(
+        start,
+        energy,
+        method,
+        domain=sq,
+        max_steps=max_steps,
+        chunk=1,
+        progress=lambda k, e: ends.append((k, time.perf_counter() - t0)),
+    )
+    total = time.perf_counter() - t0
+    h = sol.history
+    scale = start.n_triangles if energy == "odt" else start.n_points
+    ok = (scale * h["energy"] <= TARGET[energy]) & (h["min_angle_deg"] >= MIN_ANGLE)
+    hit = np.flatnonzero(ok)
+    stages = sol.stages or (dict(wall_time_s=sol.wall_time_s, compile_time_s=sol.compile_time_s),)
+    warm = sum(st["n_steps"] for st in stages[:-1])
+    k_end = dict(ends)
+    t_iter = np.diff([0.0, *[k_end[k] for k in sorted(k_end)]])[1:]
+    median_iter = float(np.median(t_iter)) if t_iter.size else float("nan")
+    row = dict(
+        peer="diffmesh",
+        energy=energy,
+        method=f"{method} (default{', + warm start' if warm else ''})",
+        warm_start_steps=warm,
+        iterations=sol.n_steps,
+        result=sol.result_name,
+        total_s=total,
+        compile_s=float(sol.compile_time_s),
+        median_iteration_s=median_iter,
+        final=float(scale * h["energy"][-1]),
+        final_min_angle=float(h["min_angle_deg"][-1]),
+        first_at_quality=None,
+        seconds=None,
+        seconds_compile_excluded=None,
+    )
+    if hit.size:
+        k = int(hit[0])
+        # k = 0: met by the warm start, known at the end of the main stage's first call
+        s = k_end[max(k, 1)]
+        # each stage's compile_time_s is its compilation plus one iteration: take the
+        # compilation out, put one median iteration back (one per stage)
+        excl = s - float(sol.compile_time_s) + len(stages) * median_iter
+        row.update(first_at_quality=k, seconds=s, seconds_compile_excluded=excl)
+    return row
+
+
+def _cgal_cdt(pts):
+    from CGAL import CGAL_Mesh_2 as M
+    from CGAL.CGAL_Kernel import Point_2
+
+    cdt = M.Mesh_2_Constrained_Delaunay_triangulation_2()
+    handles = [cdt.insert(Point_2(float(x), float(y))) for x, y in pts]
+    for axis, value in ((1, 0.0), (0, 1.0), (1, 1.0), (0, 0.0)):
+        on = np.flatnonzero(np.abs(pts[:, axis] - value) < 1e-12)
+        on = on[np.argsort(pts[on, 1 - axis])]
+        for a, b in zip(on[:-1], on[1:], strict=True):
+            cdt.insert_constraint(handles[a], handles[b])
+    for f in cdt.finite_faces():
+        f.set_in_domain(True)
+    return cdt
+
+
+def _cgal_arrays(cdt):
+    index, pts = {}, []
+    for v in cdt.finite_vertices():
+        index[(v.point().x(), v.point().y())] = len(pts)
+        pts.append((v.point().x(), v.point().y()))
+    tris = [
+        [index[(f.vertex(i).point().x(), f.vertex(i).point().y())] for i in range(3)]
+        for f in cdt.finite_faces()
+    ]
+    return np.asarray(pts), np.asarray(tris)
+
+
+def cgal(start, max_steps):
+    from CGAL import CGAL_Mesh_2 as M
+
+    sq = dm.unit_square()
+    cdt = _cgal_cdt(np.asarray(start.points))
+    cvt = dm.CVTEnergy(domain=sq)
+    spent, done, row = 0.0, 0, None
+    for k in [c for c in CHECKS if c <= max_steps]:
+        par = M.Mesh_2_parameters()
+        par.set_max_iteration_number(k - done)
+        par.set_convergence(0.0)
+        par.set_freeze_bound(0.0)
+        t = time.perf_counter()
+        M.lloyd_optimize_mesh_2(cdt, par)
+        spent += time.perf_counter() - t
+        done = k
+        p, tri = _cgal_arrays(cdt)
+        mesh = dm.Mesh.from_arrays(p, tri, domain=sq)
+        ne = mesh.n_points * float(cvt(mesh.points, mesh))
+        ang = float(_min_angles(p, tri).min())
+        row = dict(final=ne, final_min_angle=ang, iterations=k, total_s=spent)
+        if ne <= TARGET["cvt"] and ang >= MIN_ANGLE:
+            row.update(first_at_quality=k, seconds=spent)
+            break
+    out = dict(
+        peer="CGAL 6.0 lloyd_optimize_mesh_2",
+        energy="cvt",
+        method="Lloyd (boundary fixed)",
+        first_at_quality=None,
+        seconds=None,
+        seconds_compile_excluded=None,
+    )
+    out.update(row)
+    if out["seconds"] is not None:
+        out["seconds_compile_excluded"] = out["seconds"]
+    return out
+
+
+def _delaunay(p):
+    """scipy's Delaunay triangles without the zero-area ones Qhull leaves along the
+    straight, evenly sampled sides of the square (whose circumcenters are at infinity)."""
+    t = scipy.spatial.Delaunay(p).simplices.astype(np.int64)
+    a, b, c = p[t[:, 0]], p[t[:, 1]], p[t[:, 2]]
+    cross = (b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0]
+    return t[np.abs(cross) > 1e-12 * np.abs(cross).mean()]
+
+
+def numpy_odt(start, max_steps):
+    p = np.asarray(start.points, dtype=np.float64).copy()
+    t = np.asarray(start.triangles, dtype=np.int64)
+    n = p.shape[0]
+    kind = np.asarray(start.vertex_kind)
+    free = kind == dm.VertexKind.INTERIOR
+    ref = start.n_triangles * float(dm.ODTEnergy()(start.points, start))
+    assert abs(_ntq(p, t) - ref) <= 1e-9 * ref, "the NumPy ODT energy disagrees with ours"
+    spent, row = 0.0, None
+    for k in range(1, max_steps + 1):
+        s = time.perf_counter()
+        a, b, c = p[t[:, 0]], p[t[:, 1]], p[t[:, 2]]
+        e1, e2 = b - a, c - a
+        cross = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+        l1, l2 = np.sum(e1 * e1, 1), np.sum(e2 * e2, 1)
+        cc = a + np.stack([e2[:, 1] * l1 - e1[:, 1] * l2, e1[:, 0] * l2 - e2[:, 0] * l1], 1) / (
+            2.0 * cross[:, None]
+        )
+        # a circumcenter outside the square (obtuse boundary triangles) is moved onto
+        # it, as iFEM's odtmesh2d does: without it the first iteration threw vertices
+        # out of the domain (measured at N = 2000: N_T Q 1.29 -> 1.65 -> 1.7e7)
+        cc = np.clip(cc, 0.0, 1.0)
+        area = 0.5 * np.abs(cross)
+        w = np.bincount(t.ravel(), np.repeat(area, 3), minlength=n)
+        sx = np.bincount(t.ravel(), np.repeat(area * cc[:, 0], 3), minlength=n)
+        sy = np.bincount(t.ravel(), np.repeat(area * cc[:, 1], 3), minlength=n)
+        q = np.stack([sx, sy], 1) / w[:, None]
+        p = np.where(free[:, None], q, p)
+        t = _delaunay(p)
+        spent += time.perf_counter() - s
+        ntq, ang = _ntq(p, t), float(_min_angles(p, t).min())
+        row = dict(final=ntq, final_min_angle=ang, iterations=k, total_s=spent)
+        if ntq <= TARGET["odt"] and ang >= MIN_ANGLE:
+            row.update(first_at_quality=k, seconds=spent)
+            break
+    out = dict(
+        peer="NumPy + scipy Delaunay",
+        energy="odt",
+        method="Jacobi ODT fixed point, re-triangulated (optimesh's algorithm)",
+        first_at_quality=None,
+        seconds=None,
+        seconds_compile_excluded=None,
+    )
+    out.update(row)
+    if out["seconds"] is not None:
+        out["seconds_compile_excluded"] = out["seconds"]
+    return out
+
+
+def _s(x):
+    return "not reached" if x is None else f"{x:.2f}"
+
+
+def table(doc):
+    meta = doc["meta"]
+    lines = [
+        f"Measured {meta['date']}, {meta['cpus']} CPUs ({meta['machine']}), "
+        f"Python {meta['python']}; `{meta['command']}`. Target: N·E_CVT ≤ "
+        f"{TARGET['cvt']} (CVT) or N_T·Q_ODT ≤ {TARGET['odt']} (ODT) with min angle ≥ "
+        f"{MIN_ANGLE:.0f}°, within {meta['max_steps']} iterations (+ the ODT warm start). "
+        "Seconds are measured (the script's docstring says how); 'vs our Lloyd' is the "
+        "ratio of seconds with compilation to those of `cvt-lloyd` in the same row group.",
+        "",
+        "| N | seed | peer | energy | method | iterations to quality | s (with compilation) | "
+        "s (compile excluded) | vs our Lloyd | final N·E or N_T·Q | final min angle |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in doc["rows"]:
+        base = next(
+            (
+                x
+                for x in doc["rows"]
+                if x["n"] == r["n"]
+                and x["seed"] == r["seed"]
+                and x["peer"] == "diffmesh"
+                and x["method"].startswith("cvt-lloyd")
+            ),
+            None,
+        )
+        ratio = (
+            f"{r['seconds'] / base['seconds']:.2f}"
+            if r["seconds"] is not None and base is not None and base["seconds"] is not None
+            else "–"
+        )
+        k = r["first_at_quality"]
+        its = "not reached" if k is None else str(k)
+        if r.get("warm_start_steps") and k is not None:
+            its += f" (+ {r['warm_start_steps']} warm start)"
+        if k is None:
+            its += f" (ran {r['iterations']})"
+        lines.append(
+            f"| {r['n']} | {r['seed']} | {r['peer']} | {r['energy']} | {r['method']} | {its} | "
+            f"{_s(r['seconds'])} | {_s(r['seconds_compile_excluded'])} | {ratio} | "
+            f"{r['final']:.4f} | {r['final_min_angle']:.1f}° |"
+        )
+    return "\n".join(lines)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sizes", type=int, nargs="+", default=[10_000])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--max-steps", type=int, default=300)
+    ap.add_argument("--table", action="store_true", help="only rewrite the README table")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    args = ap.parse_args()
+    out = os.path.join(args.out, "time_to_quality.json")
+    if args.table:
+        with open(out) as fh:
+            from _readme import replace_section
+
+            replace_section("time_to_quality_peers", table(json.load(fh)))
+        return
+    try:
+        import CGAL  # noqa: F401
+
+        have_cgal = True
+    except ImportError:
+        have_cgal = False
+        print("CGAL bindings not installed: no CGAL peer", flush=True)
+    rows = []
+    for n in args.sizes:
+        for seed in args.seeds:
+            start = issue_start(n, seed)
+            runs = [(ours, (start, e, m, args.max_steps)) for e, m in OURS]
+            if have_cgal:
+                runs.append((cgal, (start, args.max_steps)))
+            runs.append((numpy_odt, (start, args.max_steps)))
+            for fn, fargs in runs:
+                row = dict(n=n, seed=seed, **fn(*fargs))
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    meta = dict(
+        machine=platform.machine(),
+        cpus=os.cpu_count(),
+        python=platform.python_version(),
+        date=time.strftime("%Y-%m-%d"),
+        max_steps=args.max_steps,
+        command=" ".join(["benchmarks/bench_time_to_quality.py", *sys.argv[1:]]),
+    )
+    from diffmesh.io import write_text_atomic
+
+    doc = dict(meta=meta, rows=rows)
+    os.makedirs(args.out, exist_ok=True)
+    write_text_atomic(out, json.dumps(doc, indent=1))
+    if os.path.abspath(args.out) == os.path.abspath(
+        os.path.join(os.path.dirname(__file__), "results")
+    ):
+        from _readme import replace_section
+
+        replace_section("time_to_quality_peers", table(doc))
+
+
+if __name__ == "__main__":
+    main()
