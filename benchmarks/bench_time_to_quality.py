@@ -23,7 +23,9 @@ degrees; N E_CVT with cells clipped to the square.
   CGAL's Lloyd weights the cells by a density from its sizing field (measured here: from
   the random start at N = 2000 it levels off at N E 0.2017 after 60 iterations, against
   0.1723 for ours), so it keeps much of the start's non-uniform spacing and is not
-  expected to reach the uniform target; its row shows what it reaches.
+  expected to reach the uniform target; its row shows what it reaches. Its iteration
+  cost grows faster than N (measured, /tmp script: 0.07 s at N = 1e4, 0.54 s at 3e4), so
+  at 1e5 `--peer-budget-s` stops it after about a minute.
 - **NumPy Jacobi ODT**, the optimesh algorithm: every interior vertex at once to the
   area-weighted mean of its triangles' circumcenters (`odt_update`'s formula for
   uniform rho, ``002_37b963742fc69a97.txt`` §4), circumcenters outside the square moved
@@ -31,7 +33,7 @@ degrees; N E_CVT with cells clipped to the square.
   points; boundary points fixed. The seconds are the measured sum of the updates and
   re-triangulations (the quality checks between them are not counted).
 
-Run:  python benchmarks/bench_time_to_quality.py --sizes 10000 100000 --seeds 0
+Run:  python benchmarks/bench_time_to_quality.py --sizes 10000 100000 --seeds 0 1 --peer-budget-s 60
 Writes benchmarks/results/time_to_quality.json and the table in benchmarks/README.md.
 """
 
@@ -159,7 +161,7 @@ def _cgal_arrays(cdt):
     return np.asarray(pts), np.asarray(tris)
 
 
-def cgal(start, max_steps):
+def cgal(start, max_steps, budget_s=None):
     from CGAL import CGAL_Mesh_2 as M
 
     sq = dm.unit_square()
@@ -182,6 +184,8 @@ def cgal(start, max_steps):
         row = dict(final=ne, final_min_angle=ang, iterations=k, total_s=spent)
         if ne <= TARGET["cvt"] and ang >= MIN_ANGLE:
             row.update(first_at_quality=k, seconds=spent)
+            break
+        if budget_s is not None and spent > budget_s:
             break
     out = dict(
         peer="CGAL 6.0 lloyd_optimize_mesh_2",
@@ -206,7 +210,7 @@ def _delaunay(p):
     return t[np.abs(cross) > 1e-12 * np.abs(cross).mean()]
 
 
-def numpy_odt(start, max_steps):
+def numpy_odt(start, max_steps, budget_s=None):
     p = np.asarray(start.points, dtype=np.float64).copy()
     t = np.asarray(start.triangles, dtype=np.int64)
     n = p.shape[0]
@@ -241,6 +245,8 @@ def numpy_odt(start, max_steps):
         if ntq <= TARGET["odt"] and ang >= MIN_ANGLE:
             row.update(first_at_quality=k, seconds=spent)
             break
+        if budget_s is not None and spent > budget_s:
+            break
     out = dict(
         peer="NumPy + scipy Delaunay",
         energy="odt",
@@ -265,9 +271,18 @@ def table(doc):
         f"Measured {meta['date']}, {meta['cpus']} CPUs ({meta['machine']}), "
         f"Python {meta['python']}; `{meta['command']}`. Target: N·E_CVT ≤ "
         f"{TARGET['cvt']} (CVT) or N_T·Q_ODT ≤ {TARGET['odt']} (ODT) with min angle ≥ "
-        f"{MIN_ANGLE:.0f}°, within {meta['max_steps']} iterations (+ the ODT warm start). "
-        "Seconds are measured (the script's docstring says how); 'vs our Lloyd' is the "
-        "ratio of seconds with compilation to those of `cvt-lloyd` in the same row group.",
+        f"{MIN_ANGLE:.0f}°, within {meta['max_steps']} iterations (+ the ODT warm start"
+        + (
+            f"; a peer stops at its first check after {meta['peer_budget_s']:.0f} s"
+            if meta.get("peer_budget_s") is not None
+            else ""
+        )
+        + "). "
+        "Seconds are measured (the script's docstring says how); the runs of a size share "
+        "one process, so a later seed may reuse compilations of the first ('compile "
+        "excluded' takes out what each run compiled). 'vs our Lloyd': the ratio of "
+        "seconds with compilation to those of `cvt-lloyd` at the same N and seed ('–' "
+        "where either does not reach the target).",
         "",
         "| N | seed | peer | energy | method | iterations to quality | s (with compilation) | "
         "s (compile excluded) | vs our Lloyd | final N·E or N_T·Q | final min angle |",
@@ -309,6 +324,12 @@ def main():
     ap.add_argument("--sizes", type=int, nargs="+", default=[10_000])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--max-steps", type=int, default=300)
+    ap.add_argument(
+        "--peer-budget-s",
+        type=float,
+        default=None,
+        help="stop a peer's checks once its measured seconds pass this",
+    )
     ap.add_argument("--table", action="store_true", help="only rewrite the README table")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
@@ -326,31 +347,36 @@ def main():
     except ImportError:
         have_cgal = False
         print("CGAL bindings not installed: no CGAL peer", flush=True)
+    from diffmesh.io import write_text_atomic
+
+    partial = out + ".partial"
     rows = []
     for n in args.sizes:
         for seed in args.seeds:
             start = issue_start(n, seed)
             runs = [(ours, (start, e, m, args.max_steps)) for e, m in OURS]
             if have_cgal:
-                runs.append((cgal, (start, args.max_steps)))
-            runs.append((numpy_odt, (start, args.max_steps)))
+                runs.append((cgal, (start, args.max_steps, args.peer_budget_s)))
+            runs.append((numpy_odt, (start, args.max_steps, args.peer_budget_s)))
             for fn, fargs in runs:
                 row = dict(n=n, seed=seed, **fn(*fargs))
                 rows.append(row)
                 print(json.dumps(row), flush=True)
+                # every row as it comes (a long run stopped halfway keeps its rows)
+                os.makedirs(args.out, exist_ok=True)
+                write_text_atomic(partial, json.dumps(dict(rows=rows), indent=1))
     meta = dict(
         machine=platform.machine(),
         cpus=os.cpu_count(),
         python=platform.python_version(),
         date=time.strftime("%Y-%m-%d"),
         max_steps=args.max_steps,
+        peer_budget_s=args.peer_budget_s,
         command=" ".join(["benchmarks/bench_time_to_quality.py", *sys.argv[1:]]),
     )
-    from diffmesh.io import write_text_atomic
-
     doc = dict(meta=meta, rows=rows)
-    os.makedirs(args.out, exist_ok=True)
     write_text_atomic(out, json.dumps(doc, indent=1))
+    os.remove(partial)
     if os.path.abspath(args.out) == os.path.abspath(
         os.path.join(os.path.dirname(__file__), "results")
     ):

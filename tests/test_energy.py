@@ -284,8 +284,12 @@ def test_cvt_with_density_gradient(mode):
     assert rel_err(g_ad, g_an, mask) <= 1e-10
 
 
+@pytest.mark.slow
 def test_cvt_with_interior_sites_only_in_convex_domain():
-    # all sites free: sites need not sit on the boundary of the clipping domain
+    # all sites free: sites need not sit on the boundary of the clipping domain. Under
+    # -m slow (43 s): free sites now run on ghost vertices and the fan
+    # (tests/test_free_sites.py, against an independent oracle); this checks the polygon
+    # algorithm's own free-site gradient
     pts = np.random.default_rng(0).uniform(0.2, 0.8, (80, 2))
     mesh = dm.delaunay(pts)
     energy = dm.CVTEnergy(domain=dm.unit_square(), algorithm="polygon")

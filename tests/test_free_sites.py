@@ -40,7 +40,7 @@ DOMAINS = {
         ("square", 100),
         pytest.param("hexagon", 100, marks=pytest.mark.slow),
         ("hexagon", 1000),
-        ("square", 10_000),
+        pytest.param("square", 10_000, marks=pytest.mark.slow),
     ],
 )
 def test_free_site_cells_match_the_mirror_oracle(domain, n):
@@ -71,10 +71,10 @@ def test_free_site_cells_match_the_mirror_oracle(domain, n):
 @pytest.mark.parametrize(
     ("method", "domain"),
     [
-        ("cvt-lloyd", "square"),
+        pytest.param("cvt-lloyd", "square", marks=pytest.mark.slow),
         ("lbfgs", "triangle"),
         pytest.param("lbfgs", "square", marks=pytest.mark.slow),
-        pytest.param("cvt-lloyd", "triangle", marks=pytest.mark.slow),
+        ("cvt-lloyd", "triangle"),
     ],
 )
 def test_free_site_cvt_moves_every_site_inside_the_domain(method, domain):
