@@ -138,30 +138,17 @@ def run_method(path, energy, method, steps, converge, max_steps):
 
 
 def run_cgal(path, steps):
+    from bench_time_to_quality import _cgal_arrays, _cgal_cdt
     from CGAL import CGAL_Mesh_2 as M
-    from CGAL.CGAL_Kernel import Point_2
 
     import diffmesh as dm
 
     d = np.load(path)
     pts = d["points"]
 
-    def build():
-        cdt = M.Mesh_2_Constrained_Delaunay_triangulation_2()
-        handles = [cdt.insert(Point_2(float(x), float(y))) for x, y in pts]
-        corners = [i for i, (x, y) in enumerate(pts) if x in (0.0, 1.0) and y in (0.0, 1.0)]
-        # the square's sides as constraints, through its boundary vertices in order
-        for axis, value in ((1, 0.0), (0, 1.0), (1, 1.0), (0, 0.0)):
-            on = np.flatnonzero(np.abs(pts[:, axis] - value) < 1e-12)
-            on = on[np.argsort(pts[on, 1 - axis])]
-            for a, b in zip(on[:-1], on[1:], strict=True):
-                cdt.insert_constraint(handles[a], handles[b])
-        for f in cdt.finite_faces():
-            f.set_in_domain(True)
-        return cdt, corners
-
     def lloyd(k):
-        cdt, _ = build()
+        # the square's sides as constraints, through its boundary vertices in order
+        cdt = _cgal_cdt(pts)
         par = M.Mesh_2_parameters()
         par.set_max_iteration_number(k)
         par.set_convergence(0.0)
@@ -172,16 +159,9 @@ def run_cgal(path, steps):
 
     t1, _ = lloyd(1)
     tk, cdt = lloyd(steps + 1)
-    index = {}
-    out_pts = []
-    for v in cdt.finite_vertices():
-        index[(v.point().x(), v.point().y())] = len(out_pts)
-        out_pts.append((v.point().x(), v.point().y()))
-    tris = []
-    for f in cdt.finite_faces():
-        tris.append([index[(f.vertex(i).point().x(), f.vertex(i).point().y())] for i in range(3)])
-    mesh = dm.Mesh.from_arrays(np.asarray(out_pts), np.asarray(tris))
-    moved = float(np.abs(np.sort(np.asarray(out_pts), axis=0) - np.sort(pts, axis=0)).max())
+    out_pts, tris = _cgal_arrays(cdt)
+    mesh = dm.Mesh.from_arrays(out_pts, tris)
+    moved = float(np.abs(np.sort(out_pts, axis=0) - np.sort(pts, axis=0)).max())
     return {
         "n_points": len(pts),
         "energy": "cvt",

@@ -167,7 +167,7 @@ def cgal(start, max_steps, budget_s=None):
     sq = dm.unit_square()
     cdt = _cgal_cdt(np.asarray(start.points))
     cvt = dm.CVTEnergy(domain=sq)
-    spent, done, row = 0.0, 0, None
+    spent, done = 0.0, 0
     for k in [c for c in CHECKS if c <= max_steps]:
         par = M.Mesh_2_parameters()
         par.set_max_iteration_number(k - done)
@@ -181,24 +181,28 @@ def cgal(start, max_steps, budget_s=None):
         mesh = dm.Mesh.from_arrays(p, tri, domain=sq)
         ne = mesh.n_points * float(cvt(mesh.points, mesh))
         ang = float(_min_angles(p, tri).min())
-        row = dict(final=ne, final_min_angle=ang, iterations=k, total_s=spent)
-        if ne <= TARGET["cvt"] and ang >= MIN_ANGLE:
-            row.update(first_at_quality=k, seconds=spent)
+        row = _peer_check("cvt", ne, ang, k, spent)
+        if row["seconds"] is not None or (budget_s is not None and spent > budget_s):
             break
-        if budget_s is not None and spent > budget_s:
-            break
-    out = dict(
-        peer="CGAL 6.0 lloyd_optimize_mesh_2",
-        energy="cvt",
-        method="Lloyd (boundary fixed)",
-        first_at_quality=None,
-        seconds=None,
-        seconds_compile_excluded=None,
+    return dict(peer="CGAL 6.0 lloyd_optimize_mesh_2", method="Lloyd (boundary fixed)", **row)
+
+
+def _peer_check(energy, value, angle, k, spent):
+    """A peer's row after its check at `k` iterations and `spent` measured seconds:
+    the seconds to quality are set at the first check that meets the target."""
+    met = value <= TARGET[energy] and angle >= MIN_ANGLE
+    seconds = spent if met else None
+    return dict(
+        energy=energy,
+        final=value,
+        final_min_angle=angle,
+        iterations=k,
+        total_s=spent,
+        first_at_quality=k if met else None,
+        seconds=seconds,
+        # a peer compiles nothing
+        seconds_compile_excluded=seconds,
     )
-    out.update(row)
-    if out["seconds"] is not None:
-        out["seconds_compile_excluded"] = out["seconds"]
-    return out
 
 
 def _delaunay(p):
@@ -218,7 +222,7 @@ def numpy_odt(start, max_steps, budget_s=None):
     free = kind == dm.VertexKind.INTERIOR
     ref = start.n_triangles * float(dm.ODTEnergy()(start.points, start))
     assert abs(_ntq(p, t) - ref) <= 1e-9 * ref, "the NumPy ODT energy disagrees with ours"
-    spent, row = 0.0, None
+    spent = 0.0
     for k in range(1, max_steps + 1):
         s = time.perf_counter()
         a, b, c = p[t[:, 0]], p[t[:, 1]], p[t[:, 2]]
@@ -241,24 +245,14 @@ def numpy_odt(start, max_steps, budget_s=None):
         t = _delaunay(p)
         spent += time.perf_counter() - s
         ntq, ang = _ntq(p, t), float(_min_angles(p, t).min())
-        row = dict(final=ntq, final_min_angle=ang, iterations=k, total_s=spent)
-        if ntq <= TARGET["odt"] and ang >= MIN_ANGLE:
-            row.update(first_at_quality=k, seconds=spent)
+        row = _peer_check("odt", ntq, ang, k, spent)
+        if row["seconds"] is not None or (budget_s is not None and spent > budget_s):
             break
-        if budget_s is not None and spent > budget_s:
-            break
-    out = dict(
+    return dict(
         peer="NumPy + scipy Delaunay",
-        energy="odt",
         method="Jacobi ODT fixed point, re-triangulated (optimesh's algorithm)",
-        first_at_quality=None,
-        seconds=None,
-        seconds_compile_excluded=None,
+        **row,
     )
-    out.update(row)
-    if out["seconds"] is not None:
-        out["seconds_compile_excluded"] = out["seconds"]
-    return out
 
 
 def _s(x):
