@@ -2,6 +2,9 @@
 `ValueError` (or the CLI's exit code 2), never a crash, a hang or a NaN result marked
 successful (issue 13)."""
 
+import contextlib
+import io
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
@@ -125,9 +128,7 @@ def _files_under(path):
     ),
     yaml=st.one_of(st.none(), st.text(max_size=40)),
 )
-def test_cli_refuses_bad_configs_with_exit_2_and_writes_nothing(
-    items, yaml, tmp_path_factory, capsys
-):
+def test_cli_refuses_bad_configs_with_exit_2_and_writes_nothing(items, yaml, tmp_path_factory):
     """The CLI end to end: a config that `load_config` refuses (a YAML file of random text
     and random overrides) exits 2 naming the problem, with no traceback, and leaves no
     file in `output_dir` (nothing half-written)."""
@@ -149,9 +150,12 @@ def test_cli_refuses_bad_configs_with_exit_2_and_writes_nothing(
         pass
     else:
         return  # a valid config would start a run: not this test's business
-    capsys.readouterr()
-    code = main(args + overrides)
-    err = capsys.readouterr().err
+    # stderr captured here, not by the capsys fixture, which hypothesis does not reset
+    # between examples
+    buf = io.StringIO()
+    with contextlib.redirect_stderr(buf):
+        code = main(args + overrides)
+    err = buf.getvalue()
     assert code == 2, err
     assert err.startswith("config error:") and "Traceback" not in err, err
     assert _files_under(out) == []
