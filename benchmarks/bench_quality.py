@@ -87,14 +87,19 @@ def angles(mesh):
     return np.asarray(dm.angles(mesh, degrees=True)).min(axis=1)
 
 
+TARGET = {"cvt": 0.1650, "odt": 0.600}
+"""Issue 12's quality target: the largest N E_CVT (CVT) or N_T Q_ODT (ODT)."""
+MIN_ANGLE = 30.0
+"""The smallest min angle (degrees) of issue 12's quality target."""
+
+
 def first_at_quality(sol, mesh, energy):
     """The first iteration of the method whose energy meets the quality target (N_T Q <=
     0.600 for ODT, N E <= 0.1650 for CVT; the history is the energy per iteration) with a
     min angle >= 30 degrees; None when never."""
     h = sol.history
     scale = mesh.n_triangles if energy == "odt" else mesh.n_points
-    target = 0.600 if energy == "odt" else 0.1650
-    ok = (scale * h["energy"] <= target) & (h["min_angle_deg"] >= 30.0)
+    ok = (scale * h["energy"] <= TARGET[energy]) & (h["min_angle_deg"] >= MIN_ANGLE)
     hit = np.flatnonzero(ok)
     return int(hit[0]) if hit.size else None
 

@@ -52,13 +52,11 @@ import scipy.spatial
 
 sys.path.insert(0, os.path.dirname(__file__))
 
-from bench_quality import issue_start  # noqa: E402
+from bench_quality import MIN_ANGLE, TARGET, first_at_quality, issue_start  # noqa: E402
 
 import diffmesh as dm  # noqa: E402
 
 
-TARGET = {"cvt": 0.1650, "odt": 0.600}
-MIN_ANGLE = 30.0
 OURS = [("odt", "odt-fixed-point"), ("odt", "lbfgs"), ("cvt", "cvt-lloyd"), ("cvt", "lbfgs")]
 CHECKS = [*range(1, 11), 12, 15, 20, 25, 30, 40, 50, 60, 80, 100, 120, 150, 200, 250, 300]
 
@@ -99,8 +97,7 @@ def ours(start, energy, method, max_steps):
     total = time.perf_counter() - t0
     h = sol.history
     scale = start.n_triangles if energy == "odt" else start.n_points
-    ok = (scale * h["energy"] <= TARGET[energy]) & (h["min_angle_deg"] >= MIN_ANGLE)
-    hit = np.flatnonzero(ok)
+    first = first_at_quality(sol, start, energy)
     stages = sol.stages or (dict(wall_time_s=sol.wall_time_s, compile_time_s=sol.compile_time_s),)
     warm = sum(st["n_steps"] for st in stages[:-1])
     k_end = dict(ends)
@@ -122,8 +119,8 @@ def ours(start, energy, method, max_steps):
         seconds=None,
         seconds_compile_excluded=None,
     )
-    if hit.size:
-        k = int(hit[0])
+    if first is not None:
+        k = first
         # k = 0: met by the warm start, known at the end of the main stage's first call
         s = k_end[max(k, 1)]
         # each stage's compile_time_s is its compilation plus one iteration: take the

@@ -28,7 +28,8 @@ from jaxtyping import Array, Bool, Float
 
 from ._delaunay import delaunay
 from ._geometry import circumcenters
-from ._mesh import Mesh, VertexKind
+from ._mesh import Mesh, VertexKind, point_segment_distance
+from ._voronoi import halfplanes
 
 
 DEFAULT_GHOSTS = 8
@@ -41,27 +42,27 @@ _GHOST_RADIUS = 4.0
 
 
 def _convex_edges(domain) -> np.ndarray:
-    if not domain.is_convex:
-        raise ValueError(
-            "`domain` is not convex: free sites need a convex domain (their cells are "
-            "clipped to it by half-planes)."
-        )
-    v = np.asarray(domain.vertices, dtype=np.float64)
-    return np.stack([v, np.roll(v, -1, axis=0)], axis=1)
+    # `halfplanes` refuses a non-convex domain
+    return np.asarray(halfplanes(domain))
+
+
+def _sides(x, edges):
+    """`(n_x, n_edges)` cross products $(b - a) \\times (x - a)$ of points `x` with the
+    edges `(a, b)`: non-negative on the domain's side of every edge (NumPy or JAX
+    arrays alike)."""
+    a, b = edges[None, :, 0], edges[None, :, 1]
+    d = b - a
+    w = x[:, None, :] - a
+    return d[..., 0] * w[..., 1] - d[..., 1] * w[..., 0]
 
 
 def _outside(x: np.ndarray, edges: np.ndarray, tol: float) -> np.ndarray:
     """Points farther than `tol` outside the closed convex polygon of `edges`."""
-    a, b = edges[None, :, 0], edges[None, :, 1]
-    d = b - a
-    w = x[:, None, :] - a
-    cross = (d[..., 0] * w[..., 1] - d[..., 1] * w[..., 0]) / np.linalg.norm(d, axis=-1)
-    return (cross < -tol).any(axis=1)
+    length = np.linalg.norm(edges[:, 1] - edges[:, 0], axis=-1)
+    return (_sides(x, edges) / length < -tol).any(axis=1)
 
 
 def _distance_to(x: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    from ._mesh import point_segment_distance
-
     d = point_segment_distance(x, edges).min(axis=1)
     return np.where(_outside(x, edges, 0.0), d, 0.0)
 
@@ -131,17 +132,23 @@ def free_site_mesh(
     n = pts.shape[0]
     if mesh.n_points != n + n_ghosts:
         raise ValueError("`points` has coincident sites; free sites must be distinct.")
+    mesh = tag_ghosts(mesh, np.arange(mesh.n_points) >= n)
+    check_free_sites(mesh, domain)
+    return mesh
+
+
+def tag_ghosts(mesh: Mesh, ghost: np.ndarray) -> Mesh:
+    """`mesh` with the vertices of the boolean mask `ghost` tagged `VertexKind.GHOST`
+    (on no segment) and no sliding segments left: a free-site mesh's hull is its
+    ghosts (host-side; `free_site_mesh`, and `read_mesh` for a written one)."""
     kind = np.asarray(mesh.vertex_kind).copy()
     seg = np.asarray(mesh.vertex_segment).copy()
-    kind[n:] = VertexKind.GHOST
-    seg[n:] = -1
-    mesh = mesh.replace(
+    kind[ghost], seg[ghost] = VertexKind.GHOST, -1
+    return mesh.replace(
         vertex_kind=jnp.asarray(kind, dtype=jnp.int32),
         vertex_segment=jnp.asarray(seg, dtype=jnp.int32),
         segments=jnp.zeros((0, 2, 2), dtype=mesh.points.dtype),
     )
-    check_free_sites(mesh, domain)
-    return mesh
 
 
 def has_ghosts(mesh: Mesh) -> bool:
@@ -202,8 +209,6 @@ def is_free_site_start(mesh: Mesh, domain) -> bool:
     tol = 1e-9 * _diameter(edges)
     if _outside(pts, edges, tol).any():
         return False
-    from ._mesh import point_segment_distance
-
     bnd = np.unique(mesh.boundary_edges())
     return bool((point_segment_distance(pts[bnd], edges).min(axis=1) > tol).any())
 
@@ -229,11 +234,7 @@ def restricted_triangles(
     slivers of any point set that no cell inside $\\Omega$ sees."""
     real = ~jnp.any(mesh.vertex_kind[mesh.triangles] == VertexKind.GHOST, axis=1)
     cc = circumcenters(mesh.points, mesh.triangles)
-    a, b = edges[None, :, 0], edges[None, :, 1]
-    d = b - a
-    w = cc[:, None, :] - a
-    cross = d[..., 0] * w[..., 1] - d[..., 1] * w[..., 0]
-    return real & jnp.all(cross >= 0, axis=1)
+    return real & jnp.all(_sides(cc, edges) >= 0, axis=1)
 
 
 def confine(
@@ -242,11 +243,10 @@ def confine(
     """Each point outside the closed convex polygon of `edges` (counter-clockwise, as
     `internal.halfplanes`) moved to the nearest point of its boundary; points inside
     unchanged (bit-identical)."""
+    inside = jnp.all(_sides(points, edges) >= 0, axis=1)
     a, b = edges[None, :, 0], edges[None, :, 1]
     d = b - a
     w = points[:, None, :] - a
-    cross = d[..., 0] * w[..., 1] - d[..., 1] * w[..., 0]
-    inside = jnp.all(cross >= 0, axis=1)
     t = jnp.clip(jnp.sum(w * d, -1) / jnp.sum(d * d, -1), 0.0, 1.0)
     q = a + t[..., None] * d
     k = jnp.argmin(jnp.sum((points[:, None, :] - q) ** 2, -1), axis=1)

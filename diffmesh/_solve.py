@@ -677,7 +677,6 @@ def drive(
         )
     if ck.resume is not None:
         saved = _checkpoint.load(ck.resume)
-        _checkpoint.check_fingerprint(ck.resume, saved.fingerprint, fp)
         template = eqx.filter_eval_shape(opt.init, mesh)
         fp = dict(fp, state=_checkpoint.state_digest(template))
         _checkpoint.check_fingerprint(ck.resume, saved.fingerprint, fp)

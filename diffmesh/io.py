@@ -8,10 +8,10 @@ import os
 import tempfile
 from pathlib import Path
 
-import jax.numpy as jnp
 import meshio
 import numpy as np
 
+from ._free import tag_ghosts
 from ._mesh import Mesh, VertexKind
 
 
@@ -62,14 +62,7 @@ def read_mesh(path: str | os.PathLike, *, domain=None) -> Mesh:
     mesh = Mesh.from_arrays(pts, triangles, domain=domain, fixed=fixed)
     if ghost is not None and ghost.any():
         # a free-site mesh (`free_site_mesh`): its hull vertices are the ghosts again
-        k = np.asarray(mesh.vertex_kind).copy()
-        seg = np.asarray(mesh.vertex_segment).copy()
-        k[ghost], seg[ghost] = VertexKind.GHOST, -1
-        mesh = mesh.replace(
-            vertex_kind=jnp.asarray(k, dtype=jnp.int32),
-            vertex_segment=jnp.asarray(seg, dtype=jnp.int32),
-            segments=jnp.zeros((0, 2, 2), dtype=mesh.points.dtype),
-        )
+        mesh = tag_ghosts(mesh, ghost)
     return mesh
 
 
