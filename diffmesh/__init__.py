@@ -72,12 +72,19 @@ from ._geometry import (
 from ._hull import convex_hull as convex_hull
 from ._implicit import optimized_points as optimized_points
 from ._initial import boundary_points as boundary_points, initial_mesh as initial_mesh
+from ._locate import (
+    interpolate as interpolate,
+    locate as locate,
+    nearest_vertex as nearest_vertex,
+)
 from ._mesh import (
     Mesh as Mesh,
     VertexKind as VertexKind,
     check_mesh as check_mesh,
+    pad_mesh as pad_mesh,
     restore_order as restore_order,
     spatial_order as spatial_order,
+    strip_padding as strip_padding,
 )
 from ._metrics import (
     angles as angles,
@@ -99,7 +106,12 @@ from ._metrics import (
 from ._options import SolverOptions as SolverOptions
 from ._plot import plot_mesh as plot_mesh, save_figure as save_figure
 from ._quadrature import integrate as integrate, triangle_quadrature as triangle_quadrature
-from ._shard import device_mesh as device_mesh, shard_mesh as shard_mesh
+from ._recovery import recover_gradient as recover_gradient
+from ._shard import (
+    device_mesh as device_mesh,
+    initialize_distributed as initialize_distributed,
+    shard_mesh as shard_mesh,
+)
 from ._solution import HISTORY_KEYS as HISTORY_KEYS, Result as Result, Solution as Solution
 from ._solve import (
     METHODS as METHODS,

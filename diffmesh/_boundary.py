@@ -7,7 +7,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._fast import corner_xy
-from ._mesh import Mesh, VertexKind
+from ._mesh import Mesh, VertexKind, is_padding
 
 
 def tangents(mesh: Mesh) -> tuple[Float[Array, "n_points 2"], Float[Array, "n_points 2"]]:
@@ -91,9 +91,12 @@ def feasible_steps(points, triangles, d) -> Float[Array, " n_triangles"]:
 
 
 def local_spacing(mesh: Mesh, *, longest: bool = False) -> Float[Array, " n_points"]:
-    """Shortest (or, with `longest`, longest) incident edge length of every vertex."""
+    """Shortest (or, with `longest`, longest) incident edge length of every vertex
+    (padding triangles, `pad_mesh`, have no edges)."""
     p = mesh.points[mesh.triangles]
     ell = jnp.linalg.norm(jnp.roll(p, -1, axis=1) - p, axis=-1)  # edge (k, k+1)
+    if not longest:  # a padding triangle's zero lengths would be its vertex's shortest
+        ell = jnp.where(is_padding(mesh.triangles)[:, None], jnp.inf, ell)
     ends = jnp.stack([mesh.triangles, jnp.roll(mesh.triangles, -1, axis=1)], axis=-1)
     n = mesh.points.shape[0]
     if longest:

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from ._dtype import for_predicates
+from ._mesh import is_padding
 
 
 def corner_xy(points, triangles):
@@ -89,8 +90,11 @@ def odt_closed_form_fused(
     l2 = e2x * e2x + e2y * e2y
     l3 = fx * fx + fy * fy
     energy = jnp.sum(area * (l1 + l2 + l3)) / 12.0
-    ux = (e2y * l1 - e1y * l2) / (2.0 * two_area)  # circumcenter - p0, as `circumcenters`
-    uy = (e1x * l2 - e2x * l1) / (2.0 * two_area)
+    # a zero-area triangle (a padding row `(v, v, v)`, `pad_mesh`) has weight 0: its
+    # circumcenter is taken at p0 instead of 0/0, which would spread NaN to its vertex
+    denom2 = 2.0 * jnp.where(two_area == 0, 1.0, two_area)
+    ux = (e2y * l1 - e1y * l2) / denom2  # circumcenter - p0, as `circumcenters`
+    uy = (e1x * l2 - e2x * l1) / denom2
     # obtuse at a corner: the two edges leaving it have a negative dot product
     obtuse = (e1x * e2x + e1y * e2y < 0) | (fx * e1x + fy * e1y > 0) | (fx * e2x + fy * e2y < 0)
     centroid = boundary_triangles & obtuse
@@ -123,7 +127,8 @@ def loop_metrics(
       $\\max_i \\max_{e \\ni i} |\\Delta p_i|/\\ell_e$, taken over the two edges of each corner.
 
     `mask`: optional triangles the min angle is taken over (the free-site ghosts'
-    triangles are left out); every triangle counts in the other two.
+    triangles are left out); every triangle counts in the other two. Padding triangles
+    (`pad_mesh`) count in none.
 
     **Returns:** `(min_angle_deg, n_inverted, max_relative_displacement)`.
     """
@@ -142,8 +147,9 @@ def loop_metrics(
         cross = ex[k] * ey[k - 1] - ey[k] * ex[k - 1]
         c = dot * jnp.abs(dot) / (dot * dot + cross * cross)
         best = c if best is None else jnp.maximum(best, c)
-    if mask is not None:
-        best = jnp.where(mask, best, -1.0)
+    pad = is_padding(triangles)
+    mask = ~pad if mask is None else mask & ~pad
+    best = jnp.where(mask, best, -1.0)
     top = jnp.max(best)
     cos = jnp.sign(top) * jnp.sqrt(jnp.abs(top))
     min_angle = jnp.degrees(jnp.arccos(jnp.clip(cos, -1.0, 1.0)))
@@ -151,13 +157,13 @@ def loop_metrics(
     acx, acy = xs[0] - xs[2], ys[0] - ys[2]
     bcx, bcy = xs[1] - xs[2], ys[1] - ys[2]
     p1, p2 = acx * bcy, acy * bcx
-    n_inverted = jnp.sum(p1 - p2 <= rtol * (jnp.abs(p1) + jnp.abs(p2)), dtype=jnp.int32)
+    n_inverted = jnp.sum((p1 - p2 <= rtol * (jnp.abs(p1) + jnp.abs(p2))) & ~pad, dtype=jnp.int32)
     d2 = (displacement * displacement)[triangles.T]  # (3, T)
     rel2 = jnp.maximum(
         jnp.maximum(d2[0] / jnp.minimum(sq[0], sq[2]), d2[1] / jnp.minimum(sq[0], sq[1])),
         d2[2] / jnp.minimum(sq[1], sq[2]),
     )
-    return min_angle, n_inverted, jnp.sqrt(jnp.max(rel2))
+    return min_angle, n_inverted, jnp.sqrt(jnp.max(jnp.where(pad, 0.0, rel2)))
 
 
 def compact_indices(mask: Bool[Array, " n"], size: int, block: int = 32):

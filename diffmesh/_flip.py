@@ -43,8 +43,10 @@ DEFAULT_RTOL = 1e-10
 permanent. Large enough that scaling the coordinates by $10^{\\pm 6}$ or shifting them by
 $10^3$ does not change a decision, small enough to be far below any real violation."""
 
-_NEXT = jnp.array([1, 2, 0], dtype=jnp.int32)
-_PREV = jnp.array([2, 0, 1], dtype=jnp.int32)
+# NumPy, not JAX: a JAX array made at import would start JAX's backend, and
+# `jax.distributed.initialize` must run before that (`_shard.py`)
+_NEXT = np.array([1, 2, 0], dtype=np.int32)
+_PREV = np.array([2, 0, 1], dtype=np.int32)
 
 
 def _hash32(x: Array) -> Array:
@@ -164,8 +166,9 @@ def _flip_pass(
     se = jnp.maximum(s.reshape(-1)[e], 0)
     je = jnp.argmax(nbr[se] == te[:, None], axis=-1).astype(jnp.int32)  # slot of t in s
     ae = tri[te, ke]
-    be = tri[te, _NEXT[ke]]
-    ce = tri[te, _PREV[ke]]
+    nk, pk = (ke + 1) % 3, (ke + 2) % 3  # _NEXT[ke], _PREV[ke]
+    be = tri[te, nk]
+    ce = tri[te, pk]
     de = d.reshape(-1)[e]
 
     # Conflict-free batch: each triangle votes for its candidate of smallest
@@ -191,14 +194,15 @@ def _flip_pass(
 
     # New rows. t: (a, b, c), s: (d, c, b) rotated by j. After the flip
     # t' = (a, b, d), s' = (d, c, a); outer neighbours move with their edges.
-    n_ab = nbr[te, _PREV[ke]]
-    n_ca = nbr[te, _NEXT[ke]]
-    n_bd = nbr[se, _NEXT[je]]
-    n_dc = nbr[se, _PREV[je]]
-    c_ab = con[te, _PREV[ke]]
-    c_ca = con[te, _NEXT[ke]]
-    c_bd = con[se, _NEXT[je]]
-    c_dc = con[se, _PREV[je]]
+    nj, pj = (je + 1) % 3, (je + 2) % 3
+    n_ab = nbr[te, pk]
+    n_ca = nbr[te, nk]
+    n_bd = nbr[se, nj]
+    n_dc = nbr[se, pj]
+    c_ab = con[te, pk]
+    c_ca = con[te, nk]
+    c_bd = con[se, nj]
+    c_dc = con[se, pj]
     false = jnp.zeros_like(c_ab)
     it = jnp.where(sel, te, T)
     is_ = jnp.where(sel, se, T)

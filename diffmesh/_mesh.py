@@ -14,6 +14,10 @@ Conventions (``000_6d9cd82716772d5f.txt`` "Definition" of a triangulation):
 - `neighbors[t, k]` is the triangle across local edge `k`, or `-1` on the boundary.
 - `constrained[t, k]` marks edges that flips never touch: the domain boundary, hole
   boundaries and user segments.
+- A *padding* triangle (`pad_mesh`, added by `shard_mesh` so that the triangle count
+  divides by the device count) is a row `(v, v, v)`: zero area, no neighbour, every edge
+  constrained, so it takes part in no energy, flip or metric (`is_padding`;
+  `strip_padding` removes it). No real triangle repeats a vertex.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import dataclasses
 import enum
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import numpy.typing as npt
@@ -100,20 +105,22 @@ class Mesh(eqx.Module):
         return dataclasses.replace(self, **fields)
 
     def edges(self) -> np.ndarray:
-        """Unique undirected edges `(n_edges, 2)`, smaller index first (host NumPy)."""
-        return unique_edges(np.asarray(self.triangles))
+        """Unique undirected edges `(n_edges, 2)`, smaller index first (host NumPy;
+        padding triangles have none)."""
+        tri = host_array(self.triangles)
+        return unique_edges(tri[~is_padding(tri)])
 
     def boundary_edges(self) -> np.ndarray:
         """Directed boundary edges `(n_boundary, 2)`, interior on the left (host NumPy)."""
-        tri = np.asarray(self.triangles)
-        nbr = np.asarray(self.neighbors)
-        t, k = np.nonzero(nbr < 0)
+        tri = host_array(self.triangles)
+        nbr = host_array(self.neighbors)
+        t, k = np.nonzero((nbr < 0) & ~is_padding(tri)[:, None])
         return np.stack([tri[t, _NEXT[k]], tri[t, _PREV[k]]], axis=1)
 
     def constrained_edges(self) -> np.ndarray:
         """Unique undirected constrained edges `(n, 2)`, smaller index first (host NumPy)."""
-        tri = np.asarray(self.triangles)
-        t, k = np.nonzero(np.asarray(self.constrained))
+        tri = host_array(self.triangles)
+        t, k = np.nonzero(host_array(self.constrained) & ~is_padding(tri)[:, None])
         e = np.stack([tri[t, _NEXT[k]], tri[t, _PREV[k]]], axis=1)
         return np.unique(np.sort(e, axis=1), axis=0).reshape(-1, 2)
 
@@ -214,6 +221,75 @@ class Mesh(eqx.Module):
         )
 
 
+def host_array(x) -> np.ndarray:
+    """`x` as a host NumPy array, also when it is a global `jax.Array` whose shards live
+    on other processes (`jax.distributed`): then it is gathered from all of them
+    (`multihost_utils.process_allgather`, a collective: every process must call it)."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable and not x.is_fully_replicated:
+        from jax.experimental import multihost_utils  # noqa: PLC0415
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
+
+
+def is_padding(triangles):
+    """Which rows of a `(n_triangles, 3)` array (NumPy or JAX) are padding triangles
+    `(v, v, v)` (`pad_mesh`)."""
+    return (triangles[:, 0] == triangles[:, 1]) & (triangles[:, 1] == triangles[:, 2])
+
+
+def pad_mesh(mesh: Mesh, multiple: int) -> Mesh:
+    """The same mesh with padding triangles appended so that its triangle count is a
+    multiple of `multiple` (host NumPy; `mesh` itself when it already is).
+
+    A padding triangle is the row `(v, v, v)` with `v` a vertex of the mesh's boundary,
+    neighbours `-1` and every edge constrained: its area is zero, no real triangle has it
+    as a neighbour, and the kernels recognise it (`is_padding`), so it takes part in no
+    energy, gradient, flip, inversion count or quality metric. `v` is a boundary vertex
+    so that code that reads `neighbors < 0` as "on the hull" learns nothing new.
+    `strip_padding` removes the rows again.
+    """
+    if isinstance(multiple, bool) or not isinstance(multiple, int | np.integer) or multiple < 1:
+        raise ValueError(f"`multiple` must be a positive integer, got {multiple!r}.")
+    n_pad = -mesh.n_triangles % int(multiple)
+    if n_pad == 0:
+        return mesh
+    tri = host_array(mesh.triangles)
+    nbr = host_array(mesh.neighbors)
+    real = ~is_padding(tri)
+    t, k = np.nonzero((nbr < 0) & real[:, None])
+    v = int(tri[t[0], _NEXT[k[0]]]) if t.size else int(tri[real][0, 0])
+    return mesh.replace(
+        triangles=jnp.asarray(np.concatenate([tri, np.full((n_pad, 3), v)]), dtype=jnp.int32),
+        neighbors=jnp.asarray(np.concatenate([nbr, np.full((n_pad, 3), -1)]), dtype=jnp.int32),
+        constrained=jnp.asarray(
+            np.concatenate([host_array(mesh.constrained), np.ones((n_pad, 3), dtype=bool)])
+        ),
+        **{f: jnp.asarray(host_array(getattr(mesh, f))) for f in _VERTEX_FIELDS},
+    )
+
+
+_VERTEX_FIELDS = ("points", "vertex_kind", "vertex_segment", "segments")
+
+
+def strip_padding(mesh: Mesh) -> Mesh:
+    """The mesh without its padding triangles (`pad_mesh`), the neighbour indices
+    renumbered, every array on the host's default device (gathered from all processes
+    for a mesh sharded across them). A mesh without padding keeps its triangle rows."""
+    tri = host_array(mesh.triangles)
+    nbr = host_array(mesh.neighbors)
+    keep = ~is_padding(tri)
+    new_id = np.cumsum(keep) - 1
+    nbr = nbr[keep]
+    nbr = np.where(nbr >= 0, new_id[np.maximum(nbr, 0)], -1)
+    return mesh.replace(
+        triangles=jnp.asarray(tri[keep], dtype=jnp.int32),
+        neighbors=jnp.asarray(nbr, dtype=jnp.int32),
+        constrained=jnp.asarray(host_array(mesh.constrained)[keep]),
+        **{f: jnp.asarray(host_array(getattr(mesh, f))) for f in _VERTEX_FIELDS},
+    )
+
+
 def _hilbert_keys(pts: np.ndarray, bits: int = 16) -> np.ndarray:
     """Position of every point along a Hilbert curve over its bounding box."""
     lo = pts.min(axis=0)
@@ -242,23 +318,26 @@ def spatial_order(mesh: Mesh) -> tuple[Mesh, np.ndarray]:
     **Returns:** `(mesh, order)` with `mesh.points == original.points[order]`; undo with
     `restore_order`.
     """
-    pts = np.asarray(mesh.points)
+    pts = host_array(mesh.points)
     order = np.argsort(_hilbert_keys(pts.astype(np.float64)), kind="stable")
     rank = np.empty_like(order)
     rank[order] = np.arange(order.size)
-    tri = rank[np.asarray(mesh.triangles)]
-    t_order = np.argsort(tri.min(axis=1), kind="stable")
+    tri = rank[host_array(mesh.triangles)]
+    # padding triangles (`pad_mesh`) stay last, so the real rows keep their numbering
+    key = np.where(is_padding(tri), order.size, tri.min(axis=1))
+    t_order = np.argsort(key, kind="stable")
     t_rank = np.empty_like(t_order)
     t_rank[t_order] = np.arange(t_order.size)
-    nbr = np.asarray(mesh.neighbors)[t_order]
+    nbr = host_array(mesh.neighbors)[t_order]
     nbr = np.where(nbr >= 0, t_rank[np.maximum(nbr, 0)], -1)
     out = mesh.replace(
         points=jnp.asarray(pts[order]),
         triangles=jnp.asarray(tri[t_order], dtype=jnp.int32),
         neighbors=jnp.asarray(nbr, dtype=jnp.int32),
-        constrained=jnp.asarray(np.asarray(mesh.constrained)[t_order]),
-        vertex_kind=jnp.asarray(np.asarray(mesh.vertex_kind)[order]),
-        vertex_segment=jnp.asarray(np.asarray(mesh.vertex_segment)[order]),
+        constrained=jnp.asarray(host_array(mesh.constrained)[t_order]),
+        vertex_kind=jnp.asarray(host_array(mesh.vertex_kind)[order]),
+        vertex_segment=jnp.asarray(host_array(mesh.vertex_segment)[order]),
+        segments=jnp.asarray(host_array(mesh.segments)),
     )
     return out, order
 
@@ -266,17 +345,20 @@ def spatial_order(mesh: Mesh) -> tuple[Mesh, np.ndarray]:
 def restore_order(mesh: Mesh, order: np.ndarray) -> Mesh:
     """Undo `spatial_order` on the vertex numbering (triangle rows keep their order)."""
     n = order.size
-    pts = np.empty_like(np.asarray(mesh.points))
-    pts[order] = np.asarray(mesh.points)
+    pts = np.empty_like(host_array(mesh.points))
+    pts[order] = host_array(mesh.points)
     kind = np.empty(n, dtype=np.int32)
-    kind[order] = np.asarray(mesh.vertex_kind)
+    kind[order] = host_array(mesh.vertex_kind)
     seg = np.empty(n, dtype=np.int32)
-    seg[order] = np.asarray(mesh.vertex_segment)
+    seg[order] = host_array(mesh.vertex_segment)
     return mesh.replace(
         points=jnp.asarray(pts),
-        triangles=jnp.asarray(order[np.asarray(mesh.triangles)], dtype=jnp.int32),
+        triangles=jnp.asarray(order[host_array(mesh.triangles)], dtype=jnp.int32),
+        neighbors=jnp.asarray(host_array(mesh.neighbors)),
+        constrained=jnp.asarray(host_array(mesh.constrained)),
         vertex_kind=jnp.asarray(kind),
         vertex_segment=jnp.asarray(seg),
+        segments=jnp.asarray(host_array(mesh.segments)),
     )
 
 
@@ -593,16 +675,28 @@ def check_mesh(mesh: Mesh, reference: Mesh | None = None) -> list[str]:
     an edge and set on every boundary edge; no overlapping triangles (vertex stars that
     wrap twice, crossing boundary curves, a component inside another); with a `reference`
     mesh (e.g. before flips),
-    the same points and the same constrained and boundary edges.
+    the same points and the same constrained and boundary edges. Padding triangles
+    (`pad_mesh`) must have no neighbour and every edge constrained; the checks above
+    apply to the other triangles.
     """
     problems: list[str] = []
-    pts = np.asarray(mesh.points)
-    tri = np.asarray(mesh.triangles)
-    nbr = np.asarray(mesh.neighbors)
-    con = np.asarray(mesh.constrained)
+    pts = host_array(mesh.points)
+    tri = host_array(mesh.triangles)
     n = pts.shape[0]
     if tri.min() < 0 or tri.max() >= n:
         return ["triangle index out of range"]
+    pad = is_padding(tri)
+    if pad.any():
+        nbr = host_array(mesh.neighbors)
+        bad = pad & ((nbr >= 0).any(axis=1) | ~host_array(mesh.constrained).all(axis=1))
+        if bad.any() or np.isin(nbr[~pad], np.flatnonzero(pad)).any():
+            return ["padding triangles must have no neighbour and every edge constrained"]
+        mesh = strip_padding(mesh)
+        tri = host_array(mesh.triangles)
+    if reference is not None and is_padding(host_array(reference.triangles)).any():
+        reference = strip_padding(reference)
+    nbr = host_array(mesh.neighbors)
+    con = host_array(mesh.constrained)
     p = pts[tri]
     e1 = p[:, 1] - p[:, 0]
     e2 = p[:, 2] - p[:, 0]
@@ -641,7 +735,7 @@ def check_mesh(mesh: Mesh, reference: Mesh | None = None) -> list[str]:
         except ValueError as e:
             problems.append(str(e).replace("`triangles` ", "triangles "))
     if reference is not None:
-        if not np.array_equal(np.asarray(reference.points), pts):
+        if not np.array_equal(host_array(reference.points), pts):
             problems.append("points changed")
         if not np.array_equal(reference.constrained_edges(), mesh.constrained_edges()):
             problems.append("constrained edges changed")
@@ -649,6 +743,6 @@ def check_mesh(mesh: Mesh, reference: Mesh | None = None) -> list[str]:
         mb = np.unique(np.sort(mesh.boundary_edges(), axis=1), axis=0)
         if not np.array_equal(rb, mb):
             problems.append("boundary edges changed")
-        if tri.shape != np.asarray(reference.triangles).shape:
+        if tri.shape != reference.triangles.shape:
             problems.append("triangle count changed")
     return problems

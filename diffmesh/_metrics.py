@@ -13,7 +13,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from ._dtype import for_predicates
 from ._functions import QuadraticForm, SquaredNorm
 from ._geometry import circumcenters, cross2, orient2d, signed_areas, triangle_corners
-from ._mesh import Mesh
+from ._mesh import Mesh, is_padding
 from ._quadrature import quadrature_points
 from ._validate import _quad_degree
 
@@ -51,13 +51,15 @@ def corner_angles(p: Float[Array, "n_triangles 3 2"]) -> Float[Array, "n_triangl
 
 
 def min_angle(mesh: Mesh, *, degrees: bool = False) -> Float[Array, ""]:
-    """Smallest interior angle of the mesh."""
-    return jnp.min(angles(mesh, degrees=degrees))
+    """Smallest interior angle of the mesh (padding triangles, `pad_mesh`, left out)."""
+    ang = angles(mesh, degrees=degrees)
+    return jnp.min(jnp.where(is_padding(mesh.triangles)[:, None], jnp.inf, ang))
 
 
 def max_angle(mesh: Mesh, *, degrees: bool = False) -> Float[Array, ""]:
-    """Largest interior angle of the mesh."""
-    return jnp.max(angles(mesh, degrees=degrees))
+    """Largest interior angle of the mesh (padding triangles left out)."""
+    ang = angles(mesh, degrees=degrees)
+    return jnp.max(jnp.where(is_padding(mesh.triangles)[:, None], -jnp.inf, ang))
 
 
 def radius_ratio(mesh: Mesh) -> Float[Array, " n_triangles"]:
@@ -74,12 +76,12 @@ def count_inverted(mesh: Mesh, *, rtol: float = 1e-12) -> Int[Array, ""]:
     """Number of triangles that are inverted (clockwise) or degenerate.
 
     A triangle counts when its orientation determinant is at most `rtol` times its
-    permanent, a scale-free threshold.
+    permanent, a scale-free threshold. Padding triangles (`pad_mesh`) do not count.
     """
     # in float64 for float32 points (`_dtype.py`): the decision is about the stored mesh
     p0, p1, p2 = triangle_corners(for_predicates(mesh.points), mesh.triangles)
     det, perm = orient2d(p0, p1, p2)
-    return jnp.sum(det <= rtol * perm, dtype=jnp.int32)
+    return jnp.sum((det <= rtol * perm) & ~is_padding(mesh.triangles), dtype=jnp.int32)
 
 
 def circumradii(mesh: Mesh) -> Float[Array, " n_triangles"]:
@@ -208,13 +210,14 @@ def _sup_error_sampled(mesh, f, order):
 
 
 def mesh_quality(mesh: Mesh) -> dict[str, float]:
-    """A summary dict: angle extremes (degrees), radius ratios, inverted count."""
-    ang = angles(mesh, degrees=True)
+    """A summary dict: angle extremes (degrees), radius ratios, inverted count (padding
+    triangles left out)."""
+    real = ~is_padding(mesh.triangles)
     rr = radius_ratio(mesh)
     return {
-        "min_angle_deg": float(jnp.min(ang)),
-        "max_angle_deg": float(jnp.max(ang)),
-        "mean_radius_ratio": float(jnp.mean(rr)),
-        "min_radius_ratio": float(jnp.min(rr)),
+        "min_angle_deg": float(min_angle(mesh, degrees=True)),
+        "max_angle_deg": float(max_angle(mesh, degrees=True)),
+        "mean_radius_ratio": float(jnp.mean(rr, where=real)),
+        "min_radius_ratio": float(jnp.min(rr, where=real, initial=jnp.inf)),
         "n_inverted": int(count_inverted(mesh)),
     }

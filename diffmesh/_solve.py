@@ -41,7 +41,15 @@ from ._flip import DEFAULT_RTOL, default_capacity
 from ._free import check_free_sites, free_site_mesh, has_ghosts, is_free_site_start
 from ._functions import SquaredNorm
 from ._geometry import signed_areas
-from ._mesh import Mesh, VertexKind, restore_order, spatial_order
+from ._mesh import (
+    Mesh,
+    VertexKind,
+    host_array,
+    is_padding,
+    restore_order,
+    spatial_order,
+    strip_padding,
+)
 from ._methods import AbstractMethod, FixedPoint, Minimiser, make_minimiser
 from ._options import (
     FIXED_POINT_METHODS,
@@ -54,6 +62,7 @@ from ._options import (
 from ._problem import Problem
 from ._safeguarded import RULES as SAFEGUARDED_RULES, Safeguarded
 from ._search import FeasibleBacktracking, hold_blocking
+from ._shard import shard_mesh, sharded_devices
 from ._solution import HISTORY_KEYS, Result, Solution
 from ._voronoi import halfplanes
 
@@ -298,10 +307,9 @@ def _energy_by_name(energy, rho, u, domain, options: SolverOptions):
     if energy == "cvt":
         if u is not None:
             raise ValueError("`u` is an ODT parameter; the CVT energy takes no `u`.")
-        convex = domain is not None and domain.is_convex
         return CVTEnergy(
             rho=rho,
-            domain=domain if convex else None,
+            domain=domain,
             max_degree=options.max_degree,
             # uniform rho: the fan is closed form; 4 serves the polygon algorithm
             quad_degree=min(options.quad_degree, 4) if rho is None else options.quad_degree,
@@ -374,22 +382,33 @@ def make_optimizer(
             "the Delaunay triangulation, so the mesh must be flipped to Delaunay."
         )
     rule = options.boundary_rule
-    free = has_ghosts(mesh)
+    # the host checks see the mesh without padding, on this host (`_shard.py`)
+    checked = _host_view(mesh)
+    if checked.n_triangles < mesh.n_triangles and isinstance(energy, CVTEnergy):
+        raise ValueError(
+            f"`mesh` has {mesh.n_triangles - checked.n_triangles} padding triangles "
+            "(`shard_mesh` over a device count that does not divide the triangle count): "
+            "the CVT energy does not take them yet; pass `shard_mesh(..., devices=)` a "
+            "device count that divides the triangle count."
+        )
+    free = has_ghosts(checked)
     if free:
         domain = _free_site_domain(energy, domain)
-        check_free_sites(mesh, domain)
+        check_free_sites(checked, domain)
         # no vertex slides: the sites are interior, the ghosts fixed
         rule = "fixed"
-        n_sites = int(np.sum(np.asarray(mesh.vertex_kind) != VertexKind.GHOST))
+        n_sites = int(np.sum(np.asarray(checked.vertex_kind) != VertexKind.GHOST))
         scale = 2.0 * domain.area / n_sites
     else:
         if domain is not None:
             # re-tag against the domain: raises when the mesh does not match it
-            Mesh.from_arrays(np.asarray(mesh.points), np.asarray(mesh.triangles), domain=domain)
-        area = jnp.sum(jnp.abs(signed_areas(mesh.points, mesh.triangles)))
+            Mesh.from_arrays(
+                np.asarray(checked.points), np.asarray(checked.triangles), domain=domain
+            )
+        area = jnp.sum(jnp.abs(signed_areas(checked.points, checked.triangles)))
         scale = float(2.0 * area / mesh.n_points)
-    energy.validate(mesh)
-    energy = energy.for_mesh(mesh)
+    energy.validate(checked)
+    energy = energy.for_mesh(checked)
     problem = Problem(
         energy=energy,
         lift=energy.lift,
@@ -424,6 +443,20 @@ def make_optimizer(
         gtol=options.gtol,
         xtol=options.xtol,
     )
+
+
+def _host_view(mesh: Mesh) -> Mesh:
+    """`mesh` itself, or for a mesh with padding triangles or sharded across processes,
+    `strip_padding(mesh)` (unpadded, on this host)."""
+    tri = mesh.triangles
+    if getattr(tri, "is_fully_addressable", True) and not is_padding(np.asarray(tri)).any():
+        return mesh
+    return strip_padding(mesh)
+
+
+def _placed_like(mesh: Mesh, devices) -> Mesh:
+    """`mesh` sharded over `devices` again (`shard_mesh`), or as it is for `None`."""
+    return mesh if devices is None else shard_mesh(mesh, devices)
 
 
 def optimize(
@@ -586,7 +619,14 @@ def _lloyd_warm_start(mesh, energy, rho, domain, options, reorder, resume=None):
     how = options.warm_start_method
     if resume is not None:
         return _resumed_warm_start(resume, mesh, options, f"{how} (cvt) warm start")
-    sol = optimize(mesh, cvt, how, domain=domain, reorder=reorder, options=lloyd)
+    checked = _host_view(mesh)
+    if checked.n_triangles < mesh.n_triangles:
+        # the CVT kernels do not take padding triangles (`_shard.py`): the Lloyd steps
+        # run on the unpadded mesh, and their result is sharded like `mesh` again
+        sol = optimize(checked, cvt, how, domain=domain, reorder=reorder, options=lloyd)
+        sol = eqx.tree_at(lambda s: s.mesh, sol, _placed_like(sol.mesh, sharded_devices(mesh)))
+    else:
+        sol = optimize(mesh, cvt, how, domain=domain, reorder=reorder, options=lloyd)
     record = dict(
         stage=f"{how} (cvt) warm start",
         n_steps=sol.n_steps,
@@ -655,6 +695,12 @@ def drive(
     checkpointed run's.
     """
     ck = checkpoints(checkpoint_every, checkpoint_dir, resume, chunk)
+    local = getattr(mesh.triangles, "is_fully_addressable", True)
+    if (ck.path is not None or ck.resume is not None) and not local:
+        raise ValueError(
+            "checkpoints (`checkpoint_every`, `resume`) are not supported for a mesh sharded "
+            "across processes: every process would write the same file."
+        )
     if chunk is None and ck.every is not None:
         chunk = ck.every
     if reorder is None:
@@ -683,7 +729,10 @@ def drive(
         carry, order = _checkpoint.restore(saved, template), saved.order
         past_wall, past_compile = saved.wall_time_s, saved.compile_time_s
     elif reorder:
+        # on the host, then placed again on the devices the mesh was sharded across
+        devices = sharded_devices(mesh)
         mesh, order = spatial_order(mesh)
+        mesh = _placed_like(mesh, devices)
     if on_compile is not None:
         on_compile()
     t0 = time.perf_counter()
@@ -733,8 +782,10 @@ def drive(
             on_chunk(carry)
     wall = past_wall + compile_and_first + (time.perf_counter() - t1)
     n = int(carry.k)
-    hist = {k: np.asarray(v[: n + 1]) for k, v in carry.history.items()}
-    final = carry.mesh if order is None else restore_order(carry.mesh, order)
+    hist = {k: host_array(v)[: n + 1] for k, v in carry.history.items()}
+    final = carry.mesh
+    if order is not None:
+        final = _placed_like(restore_order(final, order), sharded_devices(final))
     sol = Solution(
         mesh=final,
         result=int(carry.result),

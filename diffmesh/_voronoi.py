@@ -60,6 +60,47 @@ def halfplanes(domain) -> Float[Array, "n_edges 2 2"]:
     return jnp.asarray(np.stack([v, np.roll(v, -1, axis=0)], axis=1))
 
 
+class PolygonClip(eqx.Module):
+    """A polygonal $\\Omega$ of any shape (holes allowed) as the fan algorithm clips to it:
+    a convex partition and the boundary.
+
+    $\\mathbf 1_{K \\cap \\Omega} = \\sum_j \\mathbf 1_{K \\cap \\Omega_j}$ for the triangles
+    $\\Omega_j$ of a triangulation of $\\Omega$ (disjoint interiors), and each $K \\cap
+    \\Omega_j$ is a convex clip, so a fan piece is clipped exactly to a non-convex domain.
+
+    **Fields:**
+
+    - `parts`: `(n_parts, 3, 2, 2)` the edges of each triangle of $\\Omega$ (counter-clockwise,
+      $\\Omega_j$ on their left), as `halfplanes` gives them for a convex domain.
+    - `segments`: `(n_segments, 2, 2)` the boundary segments of $\\Omega$.
+    - `corners`: `(n_corners, 2)` the vertices of $\\Omega$.
+    """
+
+    parts: Float[Array, "n_parts 3 2 2"]
+    segments: Float[Array, "n_segments 2 2"]
+    corners: Float[Array, "n_corners 2"]
+
+
+def polygon_clip(domain) -> PolygonClip:
+    """`PolygonClip` of a `Polygon`: its constrained triangulation by Shewchuk's Triangle
+    (no added points) as the convex parts."""
+    from ._initial import _triangulate, boundary_points
+
+    verts, segs = boundary_points(domain, np.inf)  # the loops' own vertices and segments
+    pts, tri = _triangulate(domain, verts, segs, "pQ")
+    if pts.shape[0] != verts.shape[0]:  # pragma: no cover - "p" without "q"/"a" adds none
+        raise ValueError("triangulating `domain` added points; its boundary self-touches.")
+    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
+    ccw = cross2(b - a, c - a) > 0
+    b, c = np.where(ccw[:, None], b, c), np.where(ccw[:, None], c, b)
+    parts = np.stack([np.stack([a, b], 1), np.stack([b, c], 1), np.stack([c, a], 1)], 1)
+    return PolygonClip(
+        parts=jnp.asarray(parts),
+        segments=jnp.asarray(domain.segments()),
+        corners=jnp.asarray(np.concatenate(domain.loops)),
+    )
+
+
 def vertex_rings(mesh: Mesh, max_degree: int):
     """Incident triangles of every vertex in counter-clockwise order, `(n_points, max_degree)`.
 
@@ -257,7 +298,7 @@ def _triangle_moments(a, b, c, rho, quad_degree):
     )
 
 
-def _clip_segments(ux, uy, wx, wy, a, b):
+def _clip_segments(ux, uy, wx, wy, a, b, slot: int | None = None):
     """Clip closed chains of segments `(u -> w)` (one chain per row of the leading axes,
     segments on the last axis) to the half-plane left of the line `a -> b`.
 
@@ -266,7 +307,9 @@ def _clip_segments(ux, uy, wx, wy, a, b):
     the half-plane (segments wholly outside collapse to a point) plus one closing
     segment from the exit point to the entry point. No compaction and no scatter (the
     Sutherland-Hodgman `_clip` needs both); fan integrals over the chain are unchanged
-    by its degenerate segments. Returns the chains with one more segment each.
+    by its degenerate segments. Returns the chains with one more segment each, or, with
+    `slot`, the chains of the same length with the closing segment in that slot (which
+    must hold a degenerate segment).
     """
     ex, ey = b[0] - a[0], b[1] - a[1]
     su = ex * (uy - a[1]) - ey * (ux - a[0])
@@ -293,12 +336,18 @@ def _clip_segments(ux, uy, wx, wy, a, b):
     cy0 = jnp.where(has, close[1], uy[..., :1])
     cx1 = jnp.where(has, close[2], ux[..., :1])
     cy1 = jnp.where(has, close[3], uy[..., :1])
-    cat = jnp.concatenate
-    return (
-        cat([nux, cx0], -1),
-        cat([nuy, cy0], -1),
-        cat([nwx, cx1], -1),
-        cat([nwy, cy1], -1),
+    if slot is None:
+        cat = jnp.concatenate
+        return (
+            cat([nux, cx0], -1),
+            cat([nuy, cy0], -1),
+            cat([nwx, cx1], -1),
+            cat([nwy, cy1], -1),
+        )
+    # a fixed-length chain: the closing segment overwrites the spare (degenerate) `slot`
+    return tuple(
+        v.at[..., slot : slot + 1].set(c)
+        for v, c in zip((nux, nuy, nwx, nwy), (cx0, cy0, cx1, cy1), strict=True)
     )
 
 
@@ -306,7 +355,7 @@ def fan_moments(
     points: Float[Array, "n_points 2"],
     triangles: Int[Array, "n_triangles 3"],
     rho,
-    edges: Float[Array, "n_edges 2 2"] | None,
+    edges: Float[Array, "n_edges 2 2"] | PolygonClip | None,
     quad_degree: int = 4,
     capacity: int | None = None,
 ):
@@ -331,8 +380,10 @@ def fan_moments(
 
     - `points`, `triangles`: a Delaunay mesh covering $\\Omega$.
     - `rho`: an `AbstractDensity`, or `None` for $\\rho = 1$ (closed form).
-    - `edges`: `halfplanes(domain)`, or `None` for no clipping (the mesh-smoothing
-      variant, whose interior cells are never clipped).
+    - `edges`: `halfplanes(domain)`; or `polygon_clip(domain)` for any polygon (the
+      pieces of the triangles `_leaves_polygon` flags are clipped to each convex part of
+      $\\Omega$ and summed: the mesh-smoothing variant of a non-convex domain, whose
+      interior cells are cut by $\\partial\\Omega$); or `None` for no clipping.
     - `capacity`: static bound on the number of clipped triangles (default
       `default_clip_capacity(T)`).
 
@@ -353,7 +404,9 @@ def fan_moments(
     ccx = xs[0] + (e2y * l1 - e1y * l2) / two_cross  # circumcenter, as in `circumcenters`
     ccy = ys[0] + (e1x * l2 - e2x * l1) / two_cross
     outside = None
-    if edges is not None:
+    if isinstance(edges, PolygonClip):
+        outside = _leaves_polygon(xs, ys, ccx, ccy, edges)
+    elif edges is not None:
         a_e = edges[:, 0]
         d_e = edges[:, 1] - edges[:, 0]
         for k in range(edges.shape[0]):
@@ -373,13 +426,20 @@ def fan_moments(
     out = scatter_columns(cols, triangles, N)
     n_clipped = jnp.int32(0)
     if edges is not None:
+        polygon = isinstance(edges, PolygonClip)
+        # convex: one region, its half-planes; any polygon: the convex parts, summed
+        regions = edges.parts if polygon else edges[None]
         K = default_clip_capacity(T) if capacity is None else min(int(capacity), T)
         n_clipped = jnp.sum(outside, dtype=jnp.int32)
 
         def clipped(size):
+            # rematerialised under reverse-mode autodiff: a `lax.cond`'s linearisation
+            # keeps (zero-filled) residuals of the branch not taken, and those of the
+            # clipping are many arrays of the buffer's size
+            @jax.checkpoint
             def f(out):
                 return _clipped_moments(
-                    xs, ys, ccx, ccy, outside, triangles, edges, rho, quad_degree, size, out
+                    xs, ys, ccx, ccy, outside, triangles, regions, rho, quad_degree, size, out
                 )
 
             return f
@@ -394,9 +454,52 @@ def fan_moments(
     return out[:, 0], out[:, 1:3], out[:, 3], n_clipped
 
 
-def _clipped_moments(xs, ys, ccx, ccy, outside, triangles, edges, rho, quad_degree, size, out):
-    """`out` plus the fan moments of the (at most `size`) triangles whose circumcenter
-    is outside $\\Omega$, their pieces clipped to $\\Omega$, summed to the vertices."""
+def _orient(px, py, qx, qy, rx, ry):
+    return (qx - px) * (ry - py) - (qy - py) * (rx - px)
+
+
+def _leaves_polygon(xs, ys, ccx, ccy, clip: PolygonClip):
+    """Triangles whose fan pieces may leave the polygon $\\Omega$ (`(T,)` bool).
+
+    The pieces of a triangle $\\tau$ lie in $K = \\tau \\cup \\bigcup_k (c, p_k, p_{k+1})$,
+    and $\\tau \\subset \\bar\\Omega$. If $c \\in \\bar\\Omega$ and $K \\not\\subset
+    \\bar\\Omega$, then $\\partial\\Omega$ meets the interior of some $(c, p_k, p_{k+1})$: a
+    corner of $\\Omega$ is inside it, or a boundary segment crosses one of its sides
+    $(c, p_k)$ (it cannot cross a mesh edge). So: $c$ outside every part, or a proper
+    crossing, or a corner strictly inside. Degenerate contacts are not flagged; they
+    leave pieces of zero area outside.
+    """
+    a = clip.parts[None, :, :, 0]  # (1, P, 3, 2)
+    d = clip.parts[None, :, :, 1] - a
+    side = d[..., 0] * (ccy[:, None, None] - a[..., 1]) - d[..., 1] * (
+        ccx[:, None, None] - a[..., 0]
+    )
+    flag = ~jnp.any(jnp.all(side >= 0, axis=-1), axis=-1)
+    # (1, E) rows against (T, 1) columns
+    ax, ay = clip.segments[None, :, 0, 0], clip.segments[None, :, 0, 1]
+    bx, by = clip.segments[None, :, 1, 0], clip.segments[None, :, 1, 1]
+    vx, vy = clip.corners[None, :, 0], clip.corners[None, :, 1]
+    cx, cy = ccx[:, None], ccy[:, None]
+    for k in range(3):
+        px, py = xs[k][:, None], ys[k][:, None]
+        qx, qy = xs[(k + 1) % 3][:, None], ys[(k + 1) % 3][:, None]
+        o1 = _orient(cx, cy, px, py, ax, ay)
+        o2 = _orient(cx, cy, px, py, bx, by)
+        o3 = _orient(ax, ay, bx, by, cx, cy)
+        o4 = _orient(ax, ay, bx, by, px, py)
+        flag = flag | jnp.any((o1 * o2 < 0) & (o3 * o4 < 0), axis=-1)
+        s1 = _orient(cx, cy, px, py, vx, vy)
+        s2 = _orient(px, py, qx, qy, vx, vy)
+        s3 = _orient(qx, qy, cx, cy, vx, vy)
+        inside = ((s1 > 0) & (s2 > 0) & (s3 > 0)) | ((s1 < 0) & (s2 < 0) & (s3 < 0))
+        flag = flag | jnp.any(inside, axis=-1)
+    return flag
+
+
+def _clipped_moments(xs, ys, ccx, ccy, outside, triangles, regions, rho, quad_degree, size, out):
+    """`out` plus the fan moments of the (at most `size`) flagged triangles, their pieces
+    clipped to each convex region of `regions` `(R, n_edges, 2, 2)` and summed over the
+    regions (whose interiors are disjoint), then to the vertices."""
     T = triangles.shape[0]
     idx, used, _ = compact_indices(outside, size)  # idx T: unused slot
     safe = jnp.minimum(idx, T - 1)
@@ -408,14 +511,36 @@ def _clipped_moments(xs, ys, ccx, ccy, outside, triangles, edges, rho, quad_degr
     # the 2 pieces of every corner as closed chains of 3 segments, (3, size, 2, 3)
     vx = jnp.stack([jnp.stack([X, nx, cx], -1), jnp.stack([X, cx, qx], -1)], 2)
     vy = jnp.stack([jnp.stack([Y, ny, cy], -1), jnp.stack([Y, cy, qy], -1)], 2)
-    seg = (vx, vy, jnp.roll(vx, -1, axis=-1), jnp.roll(vy, -1, axis=-1))
-    for e in range(edges.shape[0]):
-        seg = _clip_segments(*seg, edges[e, 0], edges[e, 1])
-    ux, uy, wx, wy = seg
-    ax = jnp.broadcast_to(X[:, :, None, None], ux.shape)
-    ay = jnp.broadcast_to(Y[:, :, None, None], ux.shape)
-    km, (kfx, kfy), ks = _triangle_moments((ax, ay), (ux, uy), (wx, wy), rho, quad_degree)
-    kv = jnp.stack([km, kfx, kfy, ks], axis=-1).sum(axis=(2, 3))  # (3, size, 4)
+    seg0 = (vx, vy, jnp.roll(vx, -1, axis=-1), jnp.roll(vy, -1, axis=-1))
+    ax = jnp.broadcast_to(X[:, :, None, None], vx.shape[:-1] + (1,))
+    ay = jnp.broadcast_to(Y[:, :, None, None], vx.shape[:-1] + (1,))
+
+    def region_moments(seg, edges, fixed):
+        n = seg[0].shape[-1] - edges.shape[0]
+        for e in range(edges.shape[0]):
+            seg = _clip_segments(*seg, edges[e, 0], edges[e, 1], n + e if fixed else None)
+        ux, uy, wx, wy = seg
+        km, (kfx, kfy), ks = _triangle_moments((ax, ay), (ux, uy), (wx, wy), rho, quad_degree)
+        return jnp.stack([km, kfx, kfy, ks], axis=-1).sum(axis=(2, 3))  # (3, size, 4)
+
+    if regions.shape[0] == 1:
+        kv = region_moments(seg0, regions[0], fixed=False)
+    else:
+        # many parts: one compiled body scanned over them (unrolled, compile time grew
+        # with the parts), on chains with spare degenerate slots for the closing segments
+        n_spare = regions.shape[1]
+
+        def spare(v):  # degenerate segments at the chain's first point
+            return jnp.broadcast_to(v[..., :1], v.shape[:-1] + (n_spare,))
+
+        seg_fixed = tuple(
+            jnp.concatenate([s, spare(v)], -1) for s, v in zip(seg0, (vx, vy, vx, vy), strict=True)
+        )
+
+        def body(acc, edges):
+            return acc + region_moments(seg_fixed, edges, fixed=True), None
+
+        kv, _ = jax.lax.scan(body, jnp.zeros(X.shape + (4,), X.dtype), regions)
     kv = jnp.where(used[None, :, None], kv, 0.0)
     owner = triangles[safe].T  # (3, size)
     return out.at[owner.reshape(-1)].add(kv.reshape(-1, 4))

@@ -36,6 +36,7 @@ from ._free import (
     restricted_triangles as restricted_triangles,
 )
 from ._implicit import jaxopt_minimize as jaxopt_minimize
+from ._mesh import host_array as host_array, is_padding as is_padding
 from ._methods import (
     AbstractMethod as AbstractMethod,
     FixedPoint as FixedPoint,
@@ -53,6 +54,7 @@ from ._options import (
 from ._problem import Problem as Problem
 from ._safeguarded import Safeguarded as Safeguarded, diagonal_inverse as diagonal_inverse
 from ._search import FeasibleBacktracking as FeasibleBacktracking, StepResult as StepResult
+from ._shard import sharded_devices as sharded_devices
 from ._solve import LoopState as LoopState
 from ._voronoi import (
     cell_moments as cell_moments,

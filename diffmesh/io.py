@@ -12,7 +12,7 @@ import meshio
 import numpy as np
 
 from ._free import tag_ghosts
-from ._mesh import Mesh, VertexKind
+from ._mesh import Mesh, VertexKind, host_array, is_padding
 
 
 # Formats whose meshio writers keep point data, so the boundary tags survive a round trip.
@@ -70,21 +70,24 @@ def write_mesh(path: str | os.PathLike, mesh: Mesh, *, file_format: str | None =
     """Write `mesh` with meshio (format from the suffix, e.g. `.vtu`, `.msh`, `.obj`).
 
     The file is written to a temporary name in the same folder and renamed into place,
-    so a crash never leaves a half-written file at `path`.
+    so a crash never leaves a half-written file at `path`. Padding triangles
+    (`shard_mesh`, `pad_mesh`) are left out; a mesh sharded across processes is gathered
+    (every process must call this, and each writes the file: give each its own `path`
+    or write from one process after `strip_padding`).
 
     **Returns:** the path written.
     """
     path = Path(path)
     if not path.parent.exists():
         raise ValueError(f"the folder of `path` {str(path.parent)!r} does not exist.")
-    pts = np.asarray(mesh.points, dtype=np.float64)
+    pts = host_array(mesh.points).astype(np.float64)
     pts3 = np.column_stack([pts, np.zeros(pts.shape[0])])
     point_data = {}
     if path.suffix.lower() in _POINT_DATA_SUFFIXES:
-        point_data = {"vertex_kind": np.asarray(mesh.vertex_kind, dtype=np.int32)}
-    out = meshio.Mesh(
-        pts3, [("triangle", np.asarray(mesh.triangles, dtype=np.int64))], point_data=point_data
-    )
+        point_data = {"vertex_kind": host_array(mesh.vertex_kind).astype(np.int32)}
+    tri = host_array(mesh.triangles).astype(np.int64)
+    tri = tri[~is_padding(tri)]  # the padding of `shard_mesh` is no triangle
+    out = meshio.Mesh(pts3, [("triangle", tri)], point_data=point_data)
     if path.suffix.lower() == ".msh" and file_format is None:
         file_format = "gmsh22"
     if file_format is None and path.suffix.lower() not in meshio.extension_to_filetypes:

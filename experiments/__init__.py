@@ -16,6 +16,7 @@ from . import (
     delaunay_optimality,
     density_u,
     flip_counts,
+    gradient_recovery,
     interpolation_rate,
     quality,
 )
@@ -32,6 +33,7 @@ EXPERIMENTS = {
         density_u,
         interpolation_rate,
         quality,
+        gradient_recovery,
     )
 }
 

@@ -257,6 +257,48 @@ def fig_optimality(smoke, force):
     return fig
 
 
+def fig_gradient_recovery(smoke, force):
+    """Error of the gradient recovered by (3.1) against the ODT gradient, log-log: per
+    iterate of the loop (and the polished optimum), and per vertex against the exact
+    relation $3|\\nabla_{x_i}E|/|\\Omega_i|$ (seed 002, Theorem 3.5)."""
+    r = get("gradient_recovery", smoke, force)
+    rows = r["iterates"]
+    g = np.array([x["grad_norm_inf"] for x in rows])
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.5))
+    ax = axes[0]
+    ax.loglog(g, [x["max_error"] for x in rows], "o-", label="max over interior vertices")
+    ax.loglog(g, [x["rms_error"] for x in rows], "s-", label="RMS over interior vertices")
+    for key, marker, text in (("start", "kv", "random start"), ("polished", "r*", "polished")):
+        ax.loglog(r[key]["grad_norm_inf"], r[key]["max_error"], marker, ms=11, label=text)
+    ax.set_xlabel("ODT gradient max |∂E/∂x_i| (interior)")
+    ax.set_ylabel("|recovered − ∇f| / max|∇f|")
+    ax.set_title(
+        f"{r['method']} iterates, N = {r['n']}: slope {r['slope_max_error_vs_grad_norm']:.2f}"
+    )
+    ax.legend(fontsize=8)
+    ax = axes[1]
+    lo, hi = np.inf, 0.0
+    for key, label in (
+        ("start", "random start"),
+        ("loop_end", "loop end"),
+        ("polished", "polished"),
+    ):
+        d = r["per_vertex"][key]
+        pred, err = np.asarray(d["predicted"]), np.asarray(d["error"])
+        keep = (pred > 0) & (err > 0)
+        ax.loglog(pred[keep], err[keep], ".", ms=3, label=label)
+        lo, hi = min(lo, pred[keep].min()), max(hi, pred[keep].max())
+    ax.loglog([lo, hi], [lo, hi], "k--", lw=0.8, label="error = 3|∇E_i| / |Ω_i|")
+    ax.set_xlabel("3 |∂E/∂x_i| / (|Ω_i| max|∇f|)")
+    ax.set_ylabel("|recovered − ∇f|(x_i) / max|∇f|")
+    ax.set_title("per interior vertex: the error is the ODT gradient")
+    ax.legend(fontsize=8)
+    fig.suptitle(f"Gradient recovery (seed 002, (3.1)), f = {r['function']}")
+    fig.tight_layout()
+    return fig
+
+
 NEEDS = {
     "meshes": ["quality"],
     "voronoi_density": ["density_u"],
@@ -268,6 +310,7 @@ NEEDS = {
     "error_rate": ["interpolation_rate"],
     "flip_counts": ["flip_counts"],
     "optimality": ["delaunay_optimality"],
+    "gradient_recovery": ["gradient_recovery"],
 }
 
 
@@ -312,6 +355,7 @@ FIGURES = {
         fig_error_rate,
         fig_flip_counts,
         fig_optimality,
+        fig_gradient_recovery,
     )
 }
 

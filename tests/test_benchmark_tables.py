@@ -54,6 +54,7 @@ RENDERED = {
     "time_to_quality_peers": lambda: _module("bench_time_to_quality").table(
         _load("time_to_quality.json")
     ),
+    "locate": lambda: _module("bench_locate").table(_load("locate.json")),
 }
 NOT_BACKED = "Not backed by a results file"
 

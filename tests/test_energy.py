@@ -522,8 +522,9 @@ def test_bad_density_and_u():
         dm.CVTEnergy(rho=lambda x: 1.0 / x[0]).validate(mesh)
     with pytest.raises(ValueError, match="u.*not convex"):
         dm.ODTEnergy(u=lambda x: -jnp.sum(x * x)).validate(mesh)
-    with pytest.raises(ValueError, match="domain.*not convex"):
-        dm.CVTEnergy(domain=dm.l_shape())
+    # a non-convex domain cuts the interior cells by the fan algorithm only
+    with pytest.raises(ValueError, match="algorithm='polygon'.*convex"):
+        dm.CVTEnergy(domain=dm.l_shape(), algorithm="polygon")
     with pytest.raises(ValueError, match="positive definite"):
         dm.ODTEnergy(u=np.array([[1.0, 0.0], [0.0, -1.0]]))
     p = np.asarray(mesh.points).copy()

@@ -90,16 +90,7 @@ def test_generate_mesh_bad_input():
         dm.generate_mesh(sq, 100, rho=lambda x: 1.0 / x[0])
 
 
-_KNOWN = pytest.mark.xfail(
-    strict=True,
-    reason="known (issue 13, CVT on the L-shape): the interior-cells CVT of a non-convex "
-    "domain leaves a vertex near an edge; measured min angle 8.8 degrees",
-)
-OTHER = [
-    pytest.param(d, s, marks=_KNOWN) if (d, s) == ("l_shape", 2) else (d, s)
-    for d in ("l_shape", "disk", "square_with_hole")
-    for s in (1, 2)
-]
+OTHER = [(d, s) for d in ("l_shape", "disk", "square_with_hole") for s in (1, 2)]
 
 
 @pytest.mark.slow

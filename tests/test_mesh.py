@@ -1,5 +1,6 @@
 """Mesh construction, validation errors, boundary tagging, consistency checker, io."""
 
+import jax
 import jax.numpy as jnp
 import meshio
 import numpy as np
@@ -269,3 +270,72 @@ def test_unknown_suffix_is_refused_before_writing(tmp_path):
     with pytest.raises(ValueError, match=r"could not write `path` '.*out\.stl'.*nosuch"):
         dm.write_mesh(tmp_path / "out.stl", mesh, file_format="nosuch")
     assert list(tmp_path.iterdir()) == []
+
+
+# -- padding triangles (`pad_mesh`, added by `shard_mesh`) ----------------------------------
+
+
+def _padded(multiple=7):
+    pts, tris = unit_grid(4)
+    mesh = dm.Mesh.from_arrays(pts, tris)
+    return mesh, dm.pad_mesh(mesh, multiple)
+
+
+def test_pad_mesh_appends_inert_rows_and_strip_padding_removes_them():
+    mesh, padded = _padded(7)
+    T = mesh.n_triangles
+    assert padded.n_triangles == 35
+    tri, nbr = np.asarray(padded.triangles), np.asarray(padded.neighbors)
+    assert np.array_equal(tri[:T], mesh.triangles) and np.array_equal(nbr[:T], mesh.neighbors)
+    v = tri[T:]
+    assert (v == v[:, :1]).all() and np.isin(v[0, 0], mesh.boundary_edges())
+    assert (nbr[T:] == -1).all() and np.asarray(padded.constrained)[T:].all()
+    assert np.asarray(dm.internal.is_padding(tri)).sum() == 35 - T
+    # the host views and the checker see the real triangles only
+    assert dm.check_mesh(padded) == [] and dm.check_mesh(padded, reference=mesh) == []
+    assert np.array_equal(padded.edges(), mesh.edges())
+    assert np.array_equal(padded.boundary_edges(), mesh.boundary_edges())
+    assert np.array_equal(padded.constrained_edges(), mesh.constrained_edges())
+    back = dm.strip_padding(padded)
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(mesh), strict=True):
+        assert np.array_equal(a, b)
+    assert dm.pad_mesh(mesh, 1) is mesh and dm.pad_mesh(mesh, T) is mesh
+    with pytest.raises(ValueError, match="`multiple` must be a positive integer"):
+        dm.pad_mesh(mesh, 0)
+
+
+def test_check_mesh_flags_padding_that_is_not_inert():
+    _, padded = _padded(7)
+    bad = padded.replace(neighbors=padded.neighbors.at[-1, 0].set(0))
+    assert dm.check_mesh(bad) == [
+        "padding triangles must have no neighbour and every edge constrained"
+    ]
+
+
+@jax.jit
+def _inert_kernels(m):
+    disp = jnp.full(m.n_points, 1e-3)
+    return dict(
+        loop=dm.internal.loop_metrics(m.points, m.triangles, disp),
+        fused=dm.internal.odt_closed_form_fused(
+            m.points, m.triangles, jnp.any(m.neighbors < 0, axis=1)
+        ),
+        update=dm.ODTEnergy().update(m),
+        spacing=dm.internal.local_spacing(m),
+        angles=(dm.min_angle(m), dm.max_angle(m)),
+        n_inverted=dm.count_inverted(m),
+    )
+
+
+def test_padding_counts_in_no_metric_and_no_fused_kernel():
+    mesh, padded = _padded(7)
+    got, want = _inert_kernels(padded), _inert_kernels(mesh)
+    assert int(got["n_inverted"]) == 0
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-16)
+
+
+def test_write_mesh_leaves_the_padding_out(tmp_path):
+    mesh, padded = _padded(7)
+    back = dm.read_mesh(dm.write_mesh(tmp_path / "m.vtu", padded))
+    assert tri_set(back.triangles) == tri_set(mesh.triangles)

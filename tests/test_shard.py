@@ -1,35 +1,115 @@
-"""The sharded path (triangles split over 4 host devices) equals the single-device path.
+"""The sharded path equals the single-device path: triangles split over 4 host devices in
+one process, and over 2 processes of 2 devices each (`jax.distributed` on 127.0.0.1).
 
-XLA's device count is fixed when JAX starts, so the check runs in a subprocess with
-`XLA_FLAGS=--xla_force_host_platform_device_count=4` (tests/scripts/shard_check.py).
+XLA's device count is fixed when JAX starts, so the checks run in subprocesses with
+`XLA_FLAGS=--xla_force_host_platform_device_count=...` (tests/scripts/shard_check.py,
+tests/scripts/multiprocess_check.py; the computations they share are in
+tests/scripts/shard_common.py). The meshes have a triangle count that is not a multiple
+of 4, so `shard_mesh` pads them.
 """
 
 import json
 import os
+import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+import diffmesh as dm
 
-pytestmark = pytest.mark.xdist_group("shard")  # one worker runs the 4-device subprocess
+
+pytestmark = pytest.mark.xdist_group("shard")  # one worker runs the subprocesses
+
+SCRIPTS = Path(__file__).parent / "scripts"
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _env(n_devices: int) -> dict:
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n_devices}")
+    # the scripts import this checkout's diffmesh, installed or not
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
+    return env
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
-def report():
-    script = Path(__file__).parent / "scripts" / "shard_check.py"
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+def folder(tmp_path_factory):
+    return tmp_path_factory.mktemp("shard")
+
+
+@pytest.fixture(scope="module")
+def report(folder):
     run = subprocess.run(
-        [sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=600
+        [sys.executable, str(SCRIPTS / "shard_check.py"), str(folder)],
+        env=_env(4),
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert run.returncode == 0, run.stderr[-3000:]
     return json.loads(run.stdout.strip().splitlines()[-1])
 
 
+@pytest.fixture(scope="module")
+def two_processes(report, folder):
+    """The results of the two processes (`multiprocess_check.py`), each gathered to
+    its host; both are ended if they outlive the deadline."""
+    port = _free_port()
+    outs = [folder / f"process_{i}.npz" for i in range(2)]
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                str(SCRIPTS / "multiprocess_check.py"),
+                str(i),
+                str(port),
+                str(folder / "meshes.npz"),
+                str(outs[i]),
+            ],
+            env=_env(2),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    deadline = time.monotonic() + 240
+    logs = []
+    try:
+        for p in procs:
+            logs.append(p.communicate(timeout=max(1.0, deadline - time.monotonic()))[0])
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    for p, log in zip(procs, logs, strict=True):
+        assert p.returncode == 0, log[-3000:]
+    return [dict(np.load(out)) for out in outs]
+
+
 def test_mesh_is_split_over_four_devices(report):
     assert report["input_split"] == "P('triangles',)"
     assert report["devices_used"] == 4
+
+
+def test_odd_triangle_count_is_padded_to_the_device_count(report):
+    real, padded = report["n_triangles"]
+    assert real % 4 and padded % 4 == 0 and 0 < padded - real < 4
+    # the padding rows stay last, through the flips too; the padded mesh checks clean
+    # and strips back to the input
+    assert report["padding_last"]
+    assert report["padded_check"] == []
+    assert report["stripped_equal"]
 
 
 def test_sharded_energy_and_gradient_equal_single_device(report):
@@ -39,17 +119,45 @@ def test_sharded_energy_and_gradient_equal_single_device(report):
 
 def test_sharded_flips_equal_single_device(report):
     assert report["flip_one_equal"] and report["flip_full_equal"]
-    one_single, one_multi, full_single, full_multi = report["flips"]
+    one_single, full_single, one_multi, full_multi = report["flips"]
     assert one_single == one_multi > 0
     assert full_single == full_multi >= one_single
+    assert report["n_inverted"] == [0, 0]  # the padding counts as no inverted triangle
 
 
-def test_sharded_solve_equals_single_device(report):
+def test_sharded_optimize_equals_single_device(report):
     assert report["solve_triangles_equal"]
     assert report["solve_points_rel"] <= 1e-12
-    assert report["solve_steps"][0] == report["solve_steps"][1]
+    assert report["solve_steps"] == [5, 5]
 
 
-def test_uneven_split_is_refused_with_the_counts(report):
-    msg = report["uneven_error"]
-    assert msg is not None and "not a multiple of the 4 devices" in msg
+def test_cvt_refuses_a_padded_mesh_with_the_reason(report):
+    msg = report["cvt_padding_error"]
+    assert msg is not None and "padding triangles" in msg and "CVT" in msg
+
+
+def test_two_processes_equal_one_process_with_four_devices(two_processes, folder):
+    ref = np.load(folder / "four_devices.npz")
+    for i, got in enumerate(two_processes):
+        for key in ref.files:
+            a, b = got[key], ref[key]
+            if a.dtype.kind == "f":
+                err = np.abs(a - b).max() / max(np.abs(b).max(), 1e-300)
+                assert err <= 1e-12, (i, key, err)
+            else:
+                assert np.array_equal(a, b), (i, key)
+
+
+def test_two_processes_gather_the_whole_mesh(two_processes, folder):
+    moved = np.load(folder / "meshes.npz")["moved.triangles"]
+    for got in two_processes:
+        assert got["check_mesh"].size == 0
+        assert np.array_equal(got["stripped_triangles"], moved)
+
+
+def test_unreachable_coordinator_is_a_clear_error_within_the_timeout():
+    port = _free_port()  # nothing listens there
+    t0 = time.monotonic()
+    with pytest.raises(TimeoutError, match=f"coordinator at '127.0.0.1:{port}' within 1 s"):
+        dm.initialize_distributed(f"127.0.0.1:{port}", 2, 1, timeout_s=1.0)
+    assert time.monotonic() - t0 < 5.0

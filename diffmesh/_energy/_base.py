@@ -27,11 +27,17 @@ from .._functions import (
     as_convex_function,
 )
 from .._geometry import signed_areas
-from .._mesh import Mesh, VertexKind
+from .._mesh import Mesh, VertexKind, host_array, is_padding
 from .._metrics import count_inverted
 from .._quadrature import quadrature_points
 from .._validate import _deprecated, _quad_degree
-from .._voronoi import VoronoiCells, default_clip_capacity, halfplanes
+from .._voronoi import (
+    PolygonClip,
+    VoronoiCells,
+    default_clip_capacity,
+    halfplanes,
+    polygon_clip,
+)
 from ._cvt import cvt_fan_energy, cvt_fan_terms, cvt_gradient, cvt_terms
 from ._odt import _uses_closed_form, odt_energy_of_triangles, odt_update
 
@@ -148,7 +154,7 @@ class AbstractEnergy(eqx.Module):
         if n_bad:
             raise ValueError(f"`mesh` has {n_bad} inverted or degenerate triangles.")
         x, _ = quadrature_points(mesh.points, mesh.triangles, max(self.quad_degree, 1))
-        pts = np.concatenate([np.asarray(mesh.points), np.asarray(x).reshape(-1, 2)])
+        pts = np.concatenate([host_array(mesh.points), host_array(x).reshape(-1, 2)])
         check_density(self.rho, pts, "rho")
         self.check(mesh)
 
@@ -224,8 +230,8 @@ class ODTEnergy(AbstractEnergy):
         """$u$ convex (non-negative Hessian eigenvalues) at the vertices and centroids."""
         if isinstance(self.u, SquaredNorm | QuadraticForm):
             return  # convex by construction (QuadraticForm checks H > 0)
-        p = np.asarray(mesh.points)
-        tri = np.asarray(mesh.triangles)
+        p = host_array(mesh.points)
+        tri = host_array(mesh.triangles)
         x = np.concatenate([p, p[tri].mean(axis=1)])
         hess = jax.vmap(jax.hessian(lambda y: self.u(y)))(jnp.asarray(x))
         eig = np.asarray(jnp.linalg.eigvalsh(hess))
@@ -256,9 +262,16 @@ class CVTEnergy(AbstractEnergy):
 
     ``000_6d9cd82716772d5f.txt`` "Voronoi Diagram" and "Centroidal Voronoi tessellation".
     With a convex `domain`, every site is free and its Voronoi cell is clipped exactly to
-    $\\Omega$. With `domain=None`, only interior vertices contribute, with their unclipped
-    dual cells (the mesh-smoothing variant, for non-convex domains and domains with holes;
-    boundary vertices stay where they are). The mesh must be Delaunay (flip first).
+    $\\Omega$. With a non-convex `domain` (holes allowed), only interior vertices
+    contribute, each with its dual cell cut by $\\partial\\Omega$: $V_i \\cap \\Omega$ (the
+    mesh-smoothing variant; the boundary vertices move by the boundary rule of the loop,
+    not by their cells). With `domain=None`, interior vertices with their unclipped dual
+    cells. The mesh must be Delaunay (flip first).
+
+    Why cut the cells of a non-convex domain: an interior vertex beside a boundary edge
+    whose triangle is obtuse at it has its circumcenter beyond the edge, so its unclipped
+    centroid lies outside $\\Omega$ and Lloyd's map pushes it onto the edge (measured on
+    the L-shape: min angle 5.3°). The cut cell's centroid is inside.
 
     Two exact algorithms give the same values (tested to 1e-12):
 
@@ -273,7 +286,7 @@ class CVTEnergy(AbstractEnergy):
       are compiled and a `lax.cond` picks one; `optimize` picks one on the host from the
       start mesh, so its loop compiles only that one).
 
-    **Arguments:** `rho`: density; `domain`: a convex `Polygon` or `None`; `quad_degree`:
+    **Arguments:** `rho`: density; `domain`: a `Polygon` or `None`; `quad_degree`:
     quadrature degree (unused for uniform $\\rho$ by the fan, which is closed form;
     `degree` is its deprecated alias); `algorithm`: `"auto"`, `"fan"` or `"polygon"`;
     `max_degree`: the largest vertex degree the polygon algorithm holds; `clip_capacity`:
@@ -282,6 +295,7 @@ class CVTEnergy(AbstractEnergy):
 
     rho: AbstractDensity
     edges: Float[Array, "n_edges 2 2"] | None
+    clip: PolygonClip | None
     domain_area: float | None = eqx.field(static=True)
     algorithm: str = eqx.field(static=True)
     max_degree: int = eqx.field(static=True)
@@ -304,10 +318,17 @@ class CVTEnergy(AbstractEnergy):
         degree=None,
     ):
         self.rho = as_density(rho)
-        self.edges = None if domain is None else halfplanes(domain)
+        convex = domain is not None and domain.is_convex
+        self.edges = halfplanes(domain) if convex else None
+        self.clip = polygon_clip(domain) if domain is not None and not convex else None
         self.domain_area = None if domain is None else float(domain.area)
         if algorithm not in CVT_ALGORITHMS:
             raise ValueError(f"`algorithm` must be one of {CVT_ALGORITHMS}, got {algorithm!r}.")
+        if self.clip is not None and algorithm == "polygon":
+            raise ValueError(
+                "`algorithm='polygon'` clips cells to a convex `domain` only; a non-convex "
+                "`domain` uses the fan algorithm ('auto' or 'fan')."
+            )
         if not isinstance(max_degree, int) or max_degree < 3:
             raise ValueError(f"`max_degree` must be an integer >= 3, got {max_degree!r}.")
         if clip_capacity is not None and (not isinstance(clip_capacity, int) or clip_capacity < 1):
@@ -320,6 +341,11 @@ class CVTEnergy(AbstractEnergy):
         self.clip_capacity = clip_capacity
 
     # -- which algorithm ---------------------------------------------------------------
+
+    @property
+    def _region(self):
+        # what the fan clips to: the convex half-planes, a polygon's parts, or nothing
+        return self.edges if self.edges is not None else self.clip
 
     @property
     def _fan_only(self) -> bool:
@@ -357,9 +383,14 @@ class CVTEnergy(AbstractEnergy):
         if self.algorithm == "polygon":
             return self._polygon_terms(points, mesh)
         n_clipped, mass, centroid, energy = cvt_fan_terms(
-            points, mesh, self.rho, self.edges, self.quad_degree, self.clip_capacity
+            points, mesh, self.rho, self._region, self.quad_degree, self.clip_capacity
         )
         if self.edges is None:
+            if self.clip is not None:  # more flagged triangles than the buffer: not exact
+                ok = n_clipped <= self._capacity(mesh)
+                mass, centroid, energy = (
+                    jnp.where(ok, x, jnp.nan) for x in (mass, centroid, energy)
+                )
             return None, mass, centroid, energy
         ok = self._fan_ok(points, mesh, n_clipped)
         if self.algorithm == "fan":
@@ -430,6 +461,15 @@ class CVTEnergy(AbstractEnergy):
         """For the fan algorithm in a domain: the mesh covers $\\Omega$ and fits
         `clip_capacity`. For `"auto"` where the fan is not exact: the vertex degrees fit
         `max_degree` (the polygon algorithm's bound)."""
+        if self.clip is not None:
+            n_clipped = int(self.clipped_count(mesh))
+            if n_clipped > self._capacity(mesh):
+                raise ValueError(
+                    f"{n_clipped} triangles of `mesh` have fan pieces that leave the "
+                    f"non-convex domain, more than clip_capacity={self._capacity(mesh)}; "
+                    "pass a larger `clip_capacity`."
+                )
+            return
         if self.edges is None or self.algorithm == "polygon":
             return
         covered = float(self._covered_area(mesh.points, mesh))
@@ -439,7 +479,8 @@ class CVTEnergy(AbstractEnergy):
         if self.algorithm == "auto":
             if covers and n_clipped <= cap:
                 return
-            top = int(np.bincount(np.asarray(mesh.triangles).reshape(-1)).max())
+            tri = host_array(mesh.triangles)
+            top = int(np.bincount(tri[~is_padding(tri)].reshape(-1)).max())
             if top > self.max_degree:
                 raise ValueError(
                     f"a vertex of `mesh` has {top} incident triangles, more than "
@@ -462,10 +503,11 @@ class CVTEnergy(AbstractEnergy):
     @energy_entry_point
     def clipped_count(self, mesh: Mesh):
         """Number of triangles whose circumcenter lies outside $\\Omega$ (those the fan
-        algorithm clips; compare with `clip_capacity`)."""
-        if self.edges is None:
+        algorithm clips; compare with `clip_capacity`). For a non-convex domain: those
+        whose fan pieces may leave $\\Omega$ (`internal.fan_moments`)."""
+        if self._region is None:
             return jnp.int32(0)
-        return cvt_fan_terms(mesh.points, mesh, self.rho, self.edges, self.quad_degree, None)[0]
+        return cvt_fan_terms(mesh.points, mesh, self.rho, self._region, self.quad_degree, None)[0]
 
     def _capacity(self, mesh: Mesh) -> int:
         if self.clip_capacity is None:

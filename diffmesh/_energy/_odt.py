@@ -159,7 +159,9 @@ def odt_update(
     denom = jnp.zeros(n, pts.dtype).at[flat].add(jnp.repeat(weight, 3))
     safe = jnp.where(denom > 0, denom, 1.0)
     if isinstance(u, SquaredNorm):
-        cc = circumcenters(pts, tri)
+        # a zero-area triangle (a padding row, `pad_mesh`) has weight 0; its 0/0
+        # circumcenter would still make the sum NaN
+        cc = jnp.where((area == 0)[:, None], p[:, 0], circumcenters(pts, tri))
         if boundary_triangles is not None:
             outside = jnp.any(jnp.cos(corner_angles(p)) < 0, axis=1)  # obtuse
             cc = jnp.where((boundary_triangles & outside)[:, None], jnp.mean(p, axis=1), cc)

@@ -1,66 +1,27 @@
 """Run with XLA_FLAGS=--xla_force_host_platform_device_count=4: the sharded mesh gives the
-single-device results. Prints one JSON line (read by tests/test_shard.py)."""
+single-device results. Prints one JSON line (read by tests/test_shard.py). With a folder
+as argument, also saves there the meshes (`meshes.npz`) and the four-device results of
+`shard_common` (`four_devices.npz`), which tests/scripts/multiprocess_check.py must
+reproduce with two processes.
+
+The ODT checks use a mesh whose triangle count is not a multiple of 4 (`shard_mesh`
+pads it); the CVT checks one whose count is (the CVT kernels do not take padding yet).
+"""
 
 import json
+import sys
+from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
+from shard_common import odd_meshes, odt_solve, odt_work, save_meshes, to_host
 
 import diffmesh as dm
-from diffmesh import make_optimizer
-from diffmesh._fast import odt_closed_form_fused
+from diffmesh.internal import is_padding
 
 
 jax.config.update("jax_enable_x64", True)
 assert len(jax.devices()) == 4, jax.devices()
-
-# a mesh whose triangle count divides by 4
-for n in range(300, 400):
-    mesh = dm.initial_mesh(dm.unit_square(), n, kind="random", seed=3)
-    if mesh.n_triangles % 4 == 0:
-        break
-mesh, _ = dm.flip_to_delaunay(mesh)
-# the anisotropic Delaunay mesh (DT_H) of the same points: far from Euclidean Delaunay
-moved, _ = dm.flip_to_delaunay(mesh, np.diag([1.0, 25.0]))
-assert int(dm.count_inverted(moved)) == 0 and int(dm.count_illegal(moved)) > 0
-sharded = dm.shard_mesh(mesh)
-sharded_moved = dm.shard_mesh(moved)
-
-odt = dm.ODTEnergy()
-cvt = dm.CVTEnergy(domain=dm.unit_square())
-
-
-@jax.jit
-def work(m, mv):
-    e_odt, g_odt = jax.value_and_grad(odt)(m.points, m)
-    e_cvt, g_cvt = jax.value_and_grad(cvt)(m.points, m)
-    bnd = jnp.any(m.neighbors < 0, axis=1)
-    e_f, g_f, u_f = odt_closed_form_fused(m.points, m.triangles, bnd)
-    one, n_one = dm.flip_pass(mv)
-    full, n_full = dm.flip_to_delaunay(mv)
-    return dict(
-        e_odt=e_odt,
-        g_odt=g_odt,
-        e_cvt=e_cvt,
-        g_cvt=g_cvt,
-        e_f=e_f,
-        g_f=g_f,
-        u_f=u_f,
-        tri_one=one.triangles,
-        n_one=n_one,
-        tri_full=full.triangles,
-        n_full=n_full,
-        areas=dm.triangle_areas(m),
-    )
-
-
-single = work(mesh, moved)
-multi = work(sharded, sharded_moved)
-opt = make_optimizer(moved, "odt", max_steps=5, domain=dm.unit_square(), rtol=1e-14)
-solve = jax.jit(lambda m: (lambda s: (s.mesh, s.result, s.n_steps))(opt.solve(m)))
-s_mesh, s_res, s_k = solve(moved)
-m_mesh, m_res, m_k = solve(sharded_moved)
 
 
 def rel(a, b):
@@ -68,32 +29,73 @@ def rel(a, b):
     return float(np.abs(a - b).max() / max(np.abs(b).max(), 1e-300))
 
 
+# -- ODT, flips, optimize: an odd triangle count, padded ------------------------------------
+mesh, moved = odd_meshes()
+T = mesh.n_triangles
+sharded, sharded_moved = dm.shard_mesh(mesh), dm.shard_mesh(moved)
+single = to_host(odt_work(mesh, moved) | odt_solve(moved))
+multi_dev = odt_work(sharded, sharded_moved)
+multi = to_host(multi_dev | odt_solve(sharded_moved))
+if len(sys.argv) > 1:
+    save_meshes(Path(sys.argv[1]) / "meshes.npz", mesh=mesh, moved=moved)
+    np.savez(Path(sys.argv[1]) / "four_devices.npz", **multi)
+
+
+@jax.jit
+def more_work(m, mv):
+    """One flip pass and the ODT update (not in the two-process check)."""
+    one, n_one = dm.flip_pass(mv)
+    return dict(tri_one=one.triangles, n_one=n_one, u_odt=dm.ODTEnergy().update(m))
+
+
+single |= to_host(more_work(mesh, moved))
+multi |= to_host(more_work(sharded, sharded_moved))
+
+pad_rows = multi["tri_full"][T:]
 out = {
-    "n_triangles": mesh.n_triangles,
+    "n_triangles": [T, sharded.n_triangles],
     "input_split": str(sharded.triangles.sharding.spec),
-    "devices_used": len(multi["areas"].sharding.device_set),
+    "devices_used": len(multi_dev["tri_full"].sharding.device_set),
+    "padding_last": bool(
+        is_padding(pad_rows).all() and not is_padding(multi["tri_full"][:T]).any()
+    ),
+    "padded_check": dm.check_mesh(sharded_moved),
+    "stripped_equal": bool(
+        np.array_equal(np.asarray(dm.strip_padding(sharded_moved).triangles), moved.triangles)
+    ),
     "rel": {
         k: rel(multi[k], single[k])
-        for k in ("e_odt", "g_odt", "e_cvt", "g_cvt", "e_f", "g_f", "u_f")
+        for k in ("e_odt", "g_odt", "e_f", "g_f", "u_f", "u_odt", "min_angle", "solve_energy")
     },
-    "flip_one_equal": bool(np.array_equal(multi["tri_one"], single["tri_one"])),
-    "flip_full_equal": bool(np.array_equal(multi["tri_full"], single["tri_full"])),
-    "flips": [
-        int(single["n_one"]),
-        int(multi["n_one"]),
-        int(single["n_full"]),
-        int(multi["n_full"]),
-    ],
-    "solve_points_rel": rel(m_mesh.points, s_mesh.points),
-    "solve_triangles_equal": bool(np.array_equal(m_mesh.triangles, s_mesh.triangles)),
-    "solve_steps": [int(s_k), int(m_k), int(s_res), int(m_res)],
+    "flip_one_equal": bool(np.array_equal(multi["tri_one"][:T], single["tri_one"])),
+    "flip_full_equal": bool(
+        np.array_equal(multi["tri_full"][:T], single["tri_full"])
+        and np.array_equal(multi["nbr_full"][:T], single["nbr_full"])
+    ),
+    "flips": [int(single[k]) for k in ("n_one", "n_full")]
+    + [int(multi[k]) for k in ("n_one", "n_full")],
+    "n_inverted": [int(single["n_inverted"]), int(multi["n_inverted"])],
+    "solve_points_rel": rel(multi["solve_points"], single["solve_points"]),
+    "solve_triangles_equal": bool(
+        np.array_equal(multi["solve_triangles"][:T], single["solve_triangles"])
+        and is_padding(multi["solve_triangles"][T:]).all()
+    ),
+    "solve_steps": [int(single["solve_steps"]), int(multi["solve_steps"])],
 }
-odd = dm.initial_mesh(dm.unit_square(), 50, kind="random", seed=0)
-while odd.n_triangles % 4 == 0:
-    odd = dm.initial_mesh(dm.unit_square(), odd.n_points + 1, kind="random", seed=0)
+
+# -- CVT: a triangle count that divides by 4 --------------------------------------------------
+for n in range(300, 400):
+    even = dm.initial_mesh(dm.unit_square(), n, kind="random", seed=3)
+    if even.n_triangles % 4 == 0:
+        break
+even, _ = dm.flip_to_delaunay(even)
+cvt = dm.CVTEnergy(domain=dm.unit_square())
+cvt_work = jax.jit(lambda m: jax.value_and_grad(cvt)(m.points, m))
+(e1, g1), (e4, g4) = cvt_work(even), cvt_work(dm.shard_mesh(even))
+out["rel"]["e_cvt"], out["rel"]["g_cvt"] = rel(e4, e1), rel(g4, g1)
 try:
-    dm.shard_mesh(odd)
-    out["uneven_error"] = None
+    dm.make_optimizer(sharded_moved, "cvt", domain=dm.unit_square())
+    out["cvt_padding_error"] = None
 except ValueError as err:
-    out["uneven_error"] = str(err)
+    out["cvt_padding_error"] = str(err)
 print(json.dumps(out))
