@@ -257,6 +257,10 @@ def cell_moments(cells: VoronoiCells, sites: Float[Array, "n_points 2"], rho, qu
 # --------------------------------------------------------------------------------------
 
 
+SMALL_MESH = 8192
+"""Triangle count up to which `fan_moments` compiles one clipping buffer, not two."""
+
+
 def default_clip_capacity(n_triangles: int) -> int:
     """Static number of triangles whose circumcenter may leave $\\Omega$ (see
     `fan_moments`): $\\max(256, 12\\lceil\\sqrt{T}\\rceil)$, about four per boundary edge of
@@ -445,9 +449,11 @@ def fan_moments(
             return f
 
         # about 0.35 sqrt(T) triangles are clipped in a uniform mesh of a square: a
-        # buffer of sqrt(T) serves nearly every call, the full capacity the others
+        # buffer of sqrt(T) serves nearly every call, the full capacity the others. Below
+        # SMALL_MESH triangles one buffer: the second branch doubled the compile time
+        # (seconds) to save milliseconds per call
         small = min(K, max(64, int(np.ceil(np.sqrt(T)))))
-        if small < K:
+        if small < K and T > SMALL_MESH:
             out = jax.lax.cond(n_clipped <= small, clipped(small), clipped(K), out)
         else:
             out = clipped(K)(out)
