@@ -85,7 +85,9 @@ def _mesh(domain_name, n, seed, optimise):
     return domain, dm.flip_to_delaunay(mesh)[0] if not optimise else mesh
 
 
-@pytest.mark.parametrize("domain_name", sorted(DOMAINS))
+@pytest.mark.parametrize(
+    "domain_name", ["l_shape", pytest.param("square_with_hole", marks=pytest.mark.slow)]
+)
 @pytest.mark.parametrize("optimise", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_cut_cells_match_shapely(domain_name, optimise):
     domain, mesh = _mesh(domain_name, 300, 3, optimise)
