@@ -36,6 +36,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._dtype import for_predicates
 from ._mesh import Mesh
+from ._validate import nodal_values
 
 
 _TRI_CELLS = 1.0
@@ -539,17 +540,9 @@ def interpolate(
     traced) is not finite, or if `queries` is not of shape `(n_queries, 2)`.
     """
     q = _as_queries(queries)
-    shape = jnp.shape(values)
-    if len(shape) not in (1, 2) or shape[0] != mesh.n_points:
-        raise ValueError(
-            f"`values` must have shape ({mesh.n_points},) or ({mesh.n_points}, k), one row "
-            f"per vertex, got {tuple(shape)}."
-        )
-    v = jnp.asarray(values)
+    v = nodal_values(values, mesh.n_points, max_ndim=2)
     if not jnp.issubdtype(v.dtype, jnp.floating):
         v = v.astype(mesh.points.dtype)
-    if not isinstance(v, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(v))):
-        raise ValueError("`values` contains NaN or infinite entries.")
     t, lam = _locate(mesh.points, mesh.triangles, q)
     return _combine(mesh.triangles, v, t, lam)
 

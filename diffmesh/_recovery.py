@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Real
 
 from ._energy._odt import _area_gradients
 from ._geometry import signed_areas
 from ._mesh import Mesh, VertexKind
+from ._validate import nodal_values
 
 
 def recover_gradient(
@@ -53,7 +53,7 @@ def recover_gradient(
     NaN too at an interior vertex whose star has no positive area (an inverted mesh). In
     the dtype of the mesh points.
     """
-    values = _check_values(mesh, values)
+    values = nodal_values(values, mesh.n_points)
     return _recover(mesh, values)
 
 
@@ -78,34 +78,3 @@ def _recover(mesh: Mesh, values: Array) -> Array:
     safe = jnp.where(keep, area, 1.0)  # no 0/0 in the discarded rows (their gradients)
     grad = jnp.where(keep[:, None, None], -num / safe[:, None, None], jnp.nan)
     return grad.reshape((n, *channels, 2))
-
-
-def _check_values(mesh: Mesh, values) -> Array:
-    """`values` as an array of shape `(n_points, ...)`, finite when concrete."""
-    if isinstance(values, jax.core.Tracer):
-        arr = values
-    else:
-        try:
-            host = np.asarray(values)
-        except Exception as e:  # pragma: no cover - numpy raises many kinds
-            raise ValueError(f"`values` could not be converted to an array: {e}") from e
-        if host.dtype == object or not np.issubdtype(host.dtype, np.number):
-            raise ValueError(f"`values` must be a numeric array, got dtype {host.dtype}.")
-        if np.issubdtype(host.dtype, np.complexfloating):
-            raise ValueError("`values` must be real, got a complex array.")
-        arr = jnp.asarray(values)
-    if arr.ndim < 1 or arr.shape[0] != mesh.n_points:
-        raise ValueError(
-            f"`values` must have shape (n_points, ...) = ({mesh.n_points}, ...), one value "
-            f"per vertex, got shape {tuple(arr.shape)}."
-        )
-    if not isinstance(arr, jax.core.Tracer):
-        bad = ~np.isfinite(np.asarray(arr)).reshape(mesh.n_points, -1).all(axis=1)
-        if bad.any():
-            idx = np.flatnonzero(bad)
-            raise ValueError(
-                f"`values` contains NaN or infinite entries at vertices {idx[:10].tolist()}"
-                + (" ..." if idx.size > 10 else "")
-                + "."
-            )
-    return arr

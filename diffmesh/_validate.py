@@ -119,3 +119,39 @@ def check_point_callable(fn, name: str) -> None:
             f"`{name}` must return a scalar for one point x of shape (2,), got "
             f"{'shape ' + str(shape) if shape is not None else type(out).__name__}."
         )
+
+
+def nodal_values(values, n_points: int, *, max_ndim: int | None = None, name: str = "values"):
+    """Validate per-vertex values `(n_points, ...)` (at most `max_ndim` dimensions):
+    numeric and real, and finite when concrete (a traced array is only shape-checked).
+
+    **Returns:** the values as a JAX array.
+    """
+    if isinstance(values, jax.core.Tracer):
+        arr = values
+    else:
+        try:
+            host = np.asarray(values)
+        except Exception as e:  # pragma: no cover - numpy raises many kinds
+            raise ValueError(f"`{name}` could not be converted to an array: {e}") from e
+        if host.dtype == object or not np.issubdtype(host.dtype, np.number):
+            raise ValueError(f"`{name}` must be a numeric array, got dtype {host.dtype}.")
+        if np.issubdtype(host.dtype, np.complexfloating):
+            raise ValueError(f"`{name}` must be real, got a complex array.")
+        arr = jnp.asarray(values)
+    if arr.ndim < 1 or arr.shape[0] != n_points or (max_ndim is not None and arr.ndim > max_ndim):
+        allowed = f"({n_points},) or ({n_points}, k)" if max_ndim == 2 else f"({n_points}, ...)"
+        raise ValueError(
+            f"`{name}` must have shape {allowed}, one value per vertex, got shape "
+            f"{tuple(arr.shape)}."
+        )
+    if not isinstance(arr, jax.core.Tracer):
+        bad = ~np.isfinite(np.asarray(arr)).reshape(n_points, -1).all(axis=1)
+        if bad.any():
+            idx = np.flatnonzero(bad)
+            raise ValueError(
+                f"`{name}` contains NaN or infinite entries at vertices {idx[:10].tolist()}"
+                + (" ..." if idx.size > 10 else "")
+                + "."
+            )
+    return arr
