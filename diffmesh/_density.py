@@ -114,8 +114,8 @@ class GridDensity(AbstractDensity):
         v = jnp.clip((x[..., 1] - y0) / (y1 - y0) * (ny - 1), 0, ny - 1)
         j = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, nx - 2)
         i = jnp.clip(jnp.floor(v).astype(jnp.int32), 0, ny - 2)
-        fu = u - j
-        fv = v - i
+        fu = u - j.astype(u.dtype)  # explicit: int32 with a float is refused under strict promotion
+        fv = v - i.astype(v.dtype)
         g = self.values
         return (
             (1 - fu) * (1 - fv) * g[i, j]

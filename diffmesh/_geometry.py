@@ -106,7 +106,9 @@ def circumcenters(points, triangles) -> Float[Array, "n_triangles 2"]:
     """Circumcenter of every triangle, computed relative to its first vertex.
 
     $x_c = p_0 + \\frac{|e_1|^2 r(e_2) - |e_2|^2 r(e_1)}{2\\, e_1\\times e_2}$ with
-    $e_k = p_k - p_0$ and $r$ the rotation by $-90°$ written out below.
+    $e_k = p_k - p_0$ and $r$ the rotation by $-90°$ written out below. A padding row
+    `(v, v, v)` (`pad_mesh`) gets $p_v$ (not 0/0, whose NaN would reach gradients
+    through any `where` that masks it).
     """
     p0, p1, p2 = triangle_corners(points, triangles)
     e1 = p1 - p0
@@ -114,6 +116,8 @@ def circumcenters(points, triangles) -> Float[Array, "n_triangles 2"]:
     l1 = jnp.sum(e1 * e1, axis=-1)
     l2 = jnp.sum(e2 * e2, axis=-1)
     cross = cross2(e1, e2)
+    t = jnp.asarray(triangles)
+    cross = jnp.where((t[:, 0] == t[:, 1]) & (t[:, 1] == t[:, 2]), 1.0, cross)
     ux = (e2[:, 1] * l1 - e1[:, 1] * l2) / (2.0 * cross)
     uy = (e1[:, 0] * l2 - e2[:, 0] * l1) / (2.0 * cross)
     return p0 + jnp.stack([ux, uy], axis=-1)

@@ -8,6 +8,7 @@ interpolation error $Q(\\mathcal{T}, f, p)$ of ``002_37b963742fc69a97.txt`` Defi
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._dtype import for_predicates
@@ -146,7 +147,7 @@ def weighted_edge_sum(mesh: Mesh) -> Float[Array, ""]:
 def interpolation_error(
     mesh: Mesh, f, p: float | int = 1, *, quad_degree: int = 6, degree=None
 ) -> Float[Array, ""]:
-    """$Q(\\mathcal{T}, f, p) = \\|f - f_{I,\\mathcal{T}}\\|_{L^p}$ for $p = 1, 2, \\infty$.
+    """$Q(\\mathcal{T}, f, p) = \\|f - f_{I,\\mathcal{T}}\\|_{L^p}$ for $1 \\le p \\le \\infty$.
 
     ``002_37b963742fc69a97.txt`` Definition 2.2. The $L^1$ and $L^2$ norms use
     `triangle_quadrature(quad_degree)` (exact for polynomial $f$ when `quad_degree` is at least the
@@ -161,12 +162,14 @@ def interpolation_error(
 
     - `mesh`: a `Mesh`.
     - `f`: a function of points `(..., 2) -> (...)` (e.g. a `SquaredNorm()`).
-    - `p`: `1`, `2` or `jnp.inf`.
+    - `p`: a real number in $[1, \\infty]$ (`jnp.inf` for the maximum); other values,
+      and a non-number, raise `ValueError`. A finite $p$ integrates $|f - f_I|^p$ with
+      the same quadrature (exact when that is a polynomial of degree at most
+      `quad_degree`, e.g. an even $p$ for polynomial $f$).
     - `quad_degree`: quadrature degree / lattice order (`degree` is its deprecated alias).
     """
     quad_degree = _quad_degree(None if degree is not None else quad_degree, degree, 6)
-    if p not in (1, 2, float("inf")):
-        raise ValueError(f"`p` must be 1, 2 or inf, got {p!r}.")
+    p = _exponent(p)
     if p == float("inf"):
         if isinstance(f, SquaredNorm):
             return max_min_containment_radius(mesh) ** 2
@@ -182,7 +185,20 @@ def interpolation_error(
     err = jnp.abs(f_i - f(x))
     if p == 1:
         return jnp.sum(jnp.abs(wa) * err)
-    return jnp.sqrt(jnp.sum(jnp.abs(wa) * err * err))
+    if p == 2:
+        return jnp.sqrt(jnp.sum(jnp.abs(wa) * err * err))
+    return jnp.sum(jnp.abs(wa) * err**p) ** (1.0 / p)
+
+
+def _exponent(p) -> float:
+    """The `p` of an $L^p$ norm: a real number in $[1, \\infty]$ (a Python or NumPy
+    scalar, not a traced value: it selects the code path)."""
+    if isinstance(p, bool) or not isinstance(p, int | float | np.integer | np.floating):
+        raise ValueError(f"`p` must be a real number in [1, inf], got {p!r}.")
+    p = float(p)
+    if not (p >= 1.0):  # also catches NaN
+        raise ValueError(f"`p` must be in [1, inf], got {p!r}.")
+    return p
 
 
 def _barycentric_of(mesh, x):
@@ -197,8 +213,6 @@ def _barycentric_of(mesh, x):
 
 
 def _sup_error_sampled(mesh, f, order):
-    import numpy as np
-
     i, j = np.meshgrid(np.arange(order + 1), np.arange(order + 1), indexing="ij")
     keep = i + j <= order
     lam = np.stack([i[keep], j[keep]], axis=1) / order

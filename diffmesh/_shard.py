@@ -27,10 +27,13 @@ edge constrained. So the pytree, the checkpoints and the files are unchanged, an
 - `v` is a boundary vertex, so code that reads `neighbors < 0` as "on the hull" (the CVT
   interior-cells variant, the ODT boundary rule) learns nothing new.
 
-Not yet: the CVT energy's kernels (`fan_moments`, `vertex_rings`) divide by the area and
-sort padding rows into a vertex's ring; `make_optimizer` refuses CVT on a padded mesh (the
-automatic ODT warm start runs its Lloyd steps on the unpadded mesh instead). Per-triangle
-outputs (`triangle_areas`, `angles`, `radius_ratio`) have rows for the padding.
+- the CVT kernels: `fan_moments` takes its circumcenter at `v` too (its pieces are the
+  point `v`: zero moments, never clipped), and `vertex_rings` leaves its corners out of
+  every ring, so the CVT energy, its gradient and the Lloyd update equal the unpadded
+  ones (the convex and non-convex clips and the polygon algorithm alike).
+
+Per-triangle outputs (`triangle_areas`, `angles`, `radius_ratio`) have rows for the
+padding.
 `strip_padding(mesh)` removes it again and brings every array back to this host (for
 writing files; `write_mesh` strips it by itself).
 

@@ -384,13 +384,6 @@ def make_optimizer(
     rule = options.boundary_rule
     # the host checks see the mesh without padding, on this host (`_shard.py`)
     checked = _host_view(mesh)
-    if checked.n_triangles < mesh.n_triangles and isinstance(energy, CVTEnergy):
-        raise ValueError(
-            f"`mesh` has {mesh.n_triangles - checked.n_triangles} padding triangles "
-            "(`shard_mesh` over a device count that does not divide the triangle count): "
-            "the CVT energy does not take them yet; pass `shard_mesh(..., devices=)` a "
-            "device count that divides the triangle count."
-        )
     free = has_ghosts(checked)
     if free:
         domain = _free_site_domain(energy, domain)
@@ -619,14 +612,7 @@ def _lloyd_warm_start(mesh, energy, rho, domain, options, reorder, resume=None):
     how = options.warm_start_method
     if resume is not None:
         return _resumed_warm_start(resume, mesh, options, f"{how} (cvt) warm start")
-    checked = _host_view(mesh)
-    if checked.n_triangles < mesh.n_triangles:
-        # the CVT kernels do not take padding triangles (`_shard.py`): the Lloyd steps
-        # run on the unpadded mesh, and their result is sharded like `mesh` again
-        sol = optimize(checked, cvt, how, domain=domain, reorder=reorder, options=lloyd)
-        sol = eqx.tree_at(lambda s: s.mesh, sol, _placed_like(sol.mesh, sharded_devices(mesh)))
-    else:
-        sol = optimize(mesh, cvt, how, domain=domain, reorder=reorder, options=lloyd)
+    sol = optimize(mesh, cvt, how, domain=domain, reorder=reorder, options=lloyd)
     record = dict(
         stage=f"{how} (cvt) warm start",
         n_steps=sol.n_steps,

@@ -25,7 +25,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._fast import compact_indices, corner_xy, scatter_columns
 from ._geometry import circumcenters, cross2
-from ._mesh import _NEXT, _PREV, Mesh
+from ._mesh import _NEXT, _PREV, Mesh, is_padding
 from ._quadrature import triangle_quadrature
 
 
@@ -116,21 +116,25 @@ def vertex_rings(mesh: Mesh, max_degree: int):
     pts = mesh.points
     T = tri.shape[0]
     N = pts.shape[0]
-    v = tri.reshape(-1)
     t = jnp.repeat(jnp.arange(T, dtype=jnp.int32), 3)
     k = jnp.tile(jnp.arange(3, dtype=jnp.int32), T)
+    # the corners of padding rows (`pad_mesh`) belong to no vertex: vertex N sorts them
+    # last and every scatter below drops them
+    real = ~jnp.repeat(is_padding(tri), 3)
+    v_pts = tri.reshape(-1)
+    v = jnp.where(real, v_pts, N)
     cen = jnp.mean(pts[tri], axis=1)
-    d = cen[t] - pts[v]
+    d = cen[t] - pts[v_pts]
     theta = jnp.arctan2(d[:, 1], d[:, 0])
-    first = nbr[t, (k + 2) % 3] < 0  # no clockwise predecessor: the ring starts here
+    first = (nbr[t, (k + 2) % 3] < 0) & real  # no clockwise predecessor: the ring starts here
     ref = jnp.full(N, -jnp.pi, dtype=pts.dtype).at[jnp.where(first, v, N)].set(theta, mode="drop")
     key = jnp.mod(theta - ref[v], 2 * jnp.pi)
     key = jnp.where(first, -1.0, key)  # exactly first even after rounding
     order = jnp.lexsort((key, v))
-    degree = jnp.zeros(N, dtype=jnp.int32).at[v].add(1)
+    degree = jnp.zeros(N, dtype=jnp.int32).at[v].add(1, mode="drop")
     start = jnp.cumsum(degree) - degree
     vs = v[order]
-    rank = jnp.arange(3 * T, dtype=jnp.int32) - start[vs]
+    rank = jnp.arange(3 * T, dtype=jnp.int32) - start.at[vs].get(mode="fill", fill_value=0)
     ring = jnp.full((N, max_degree), -1, dtype=jnp.int32)
     ring = ring.at[vs, jnp.where(rank < max_degree, rank, max_degree)].set(t[order], mode="drop")
     is_open = jnp.zeros(N, dtype=bool).at[jnp.where(first, v, N)].set(True, mode="drop")
@@ -405,17 +409,22 @@ def fan_moments(
     l1 = e1x * e1x + e1y * e1y
     l2 = e2x * e2x + e2y * e2y
     two_cross = 2.0 * (e1x * e2y - e1y * e2x)
+    # a padding row (v, v, v) (`pad_mesh`): its circumcenter is taken at v, not 0/0, so
+    # its six pieces are the point v and add exact zeros (and zero gradients)
+    pad = is_padding(triangles)
+    two_cross = jnp.where(pad, 1.0, two_cross)
     ccx = xs[0] + (e2y * l1 - e1y * l2) / two_cross  # circumcenter, as in `circumcenters`
     ccy = ys[0] + (e1x * l2 - e2x * l1) / two_cross
     outside = None
     if isinstance(edges, PolygonClip):
-        outside = _leaves_polygon(xs, ys, ccx, ccy, edges)
+        outside = _leaves_polygon(xs, ys, ccx, ccy, edges) & ~pad
     elif edges is not None:
         a_e = edges[:, 0]
         d_e = edges[:, 1] - edges[:, 0]
         for k in range(edges.shape[0]):
             side = d_e[k, 0] * (ccy - a_e[k, 1]) - d_e[k, 1] * (ccx - a_e[k, 0])
             outside = side < 0 if outside is None else outside | (side < 0)
+        outside = outside & ~pad
     cols = [[], [], [], []]  # mass, first x, first y, second; one (T,) array per corner
     for k in range(3):
         p = (xs[k], ys[k])

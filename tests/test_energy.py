@@ -251,7 +251,12 @@ def test_odt_energy_in_3d_on_tetrahedra():
 
 @pytest.mark.parametrize(
     "n, mode, algorithm",
-    [(n, "clipped", "polygon") for n in SIZES]
+    [
+        (n, "clipped", "polygon")
+        if n in (100, 10_000)
+        else pytest.param(n, "clipped", "polygon", marks=pytest.mark.slow)
+        for n in SIZES
+    ]  # CI: 100 and 1e4 (n = 10 and 1000 compile the polygon gradient for 30 s more each)
     + [(n, "interior", a) for n in SIZES[1:] for a in ("polygon", "fan")],
 )  # a 10-vertex mesh has no vertex away from the boundary for the interior variant;
 # the clipped fan algorithm uses the formula as its derivative, so it is checked against
@@ -326,11 +331,19 @@ def test_cvt_check_grads(order):
 LINEAR = dm.DensityFunction(lambda x: 1.0 + x[0] + 2.0 * x[1])  # rho |x - p|^2 is cubic
 
 
-@pytest.mark.parametrize(
-    "n", [pytest.param(n, marks=pytest.mark.slow) if n != 100 else n for n in SIZES]
-)  # CI: n = 100 (CI time); 10, 1000 and 1e4 (the polygon reference for minutes): -m slow
-@pytest.mark.parametrize("rho", [None, LINEAR], ids=["uniform", "linear"])
-@pytest.mark.parametrize("mode", ["clipped", "interior"])
+def _fan_polygon_cases():
+    """CI: n = 100, except the clipped uniform case (60 s; the clipped linear one runs the
+    same clip with quadrature); 10, 1000 and 1e4 (the polygon reference for minutes) are
+    slow."""
+    for mode in ("clipped", "interior"):
+        for rho, rho_id in ((None, "uniform"), (LINEAR, "linear")):
+            for n in SIZES:
+                slow = n != 100 or (mode, rho_id) == ("clipped", "uniform")
+                marks = (pytest.mark.slow,) if slow else ()
+                yield pytest.param(n, rho, mode, marks=marks, id=f"{mode}-{rho_id}-{n}")
+
+
+@pytest.mark.parametrize("n, rho, mode", list(_fan_polygon_cases()))
 def test_cvt_fan_equals_polygon(n, rho, mode):
     """The fast path against the reference: same masses, centroids, energy terms and
     gradients (both exact: closed form or quadrature of degree 4 on a cubic)."""
@@ -507,6 +520,29 @@ def test_cvt_density_parameter_gradient():
             - f(eqx.tree_at(getter, rho, getter(rho) - h))
         ) / (2 * h)
         assert float(getter(g)) == pytest.approx(float(fd), rel=1e-6, abs=1e-12)
+
+
+def test_grid_density_is_bilinear_and_differentiable_in_its_values():
+    """`GridDensity` against a direct evaluation: it reproduces a bilinear function
+    exactly (values sampled at the nodes, any point, rectangular bounds), clamps outside
+    the grid, and its derivative in `values` is the bilinear hat weights (which sum to
+    one)."""
+    bounds = (-1.0, 2.0, 3.0, 4.0)
+    xs, ys = np.linspace(-1.0, 3.0, 5), np.linspace(2.0, 4.0, 4)
+    bilinear = lambda x, y: 1.5 + 0.3 * x - 0.7 * y + 0.2 * x * y  # noqa: E731
+    values = bilinear(*np.meshgrid(xs, ys))  # row = y
+    rho = dm.GridDensity(values, bounds)
+    q = np.random.default_rng(0).uniform([-1.0, 2.0], [3.0, 4.0], (200, 2))
+    np.testing.assert_allclose(np.asarray(rho(q)), bilinear(q[:, 0], q[:, 1]), rtol=1e-13)
+    # outside: the nearest edge value
+    out = np.array([[-5.0, 3.0], [10.0, 10.0]])
+    clamped = np.array([[-1.0, 3.0], [3.0, 4.0]])
+    np.testing.assert_allclose(np.asarray(rho(out)), bilinear(*clamped.T), rtol=1e-13)
+    weights = jax.grad(lambda v: dm.GridDensity(v, bounds)(jnp.asarray(q[0])))(
+        jnp.asarray(values)
+    )
+    w = np.asarray(weights)
+    assert np.count_nonzero(w) == 4 and w.min() >= 0 and w.sum() == pytest.approx(1.0)
 
 
 # --------------------------------------------------------------------------------------

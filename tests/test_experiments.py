@@ -10,11 +10,19 @@ import experiments
 import paper_figures
 
 
-@pytest.fixture
-def results(tmp_path, monkeypatch):
-    monkeypatch.setenv("DIFFMESH_RESULTS", str(tmp_path / "results"))
-    monkeypatch.setenv("DIFFMESH_JAX_CACHE", "off")  # no global cache inside the test run
-    return tmp_path
+# one worker, one results folder for the module: the figure test reuses the results the
+# experiment tests saved (as `python -m paper_figures` reuses saved results) instead of
+# running the experiments again in subprocesses
+pytestmark = pytest.mark.xdist_group("experiments")
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("experiments")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("DIFFMESH_RESULTS", str(folder / "results"))
+        mp.setenv("DIFFMESH_JAX_CACHE", "off")  # no global cache inside the test run
+        yield folder
 
 
 def test_flip_counts_within_the_bound(results):
@@ -55,6 +63,25 @@ def test_figures_regenerate_from_saved_results(results, capsys):
     saved = json.loads((results / "results" / "smoke" / "flip_counts.json").read_text())
     again = experiments.get("flip_counts", smoke=True)
     assert again["elapsed_s"] == saved["elapsed_s"]
+
+
+@pytest.mark.slow  # about 130 s at smoke size (each outer step compiles the implicit solve)
+def test_learn_density_smoke_and_figure(results):
+    """The learning loop runs end to end at smoke size, the comparison rows are valid
+    meshes above the lower bound of seed 002 Theorem 4.2, and the figure renders."""
+    r = experiments.run_experiment("learn_density", smoke=True)
+    hist = r["learning"]["history"]
+    assert len(hist) == 2 and all(h["grad_norm"] > 0 for h in hist)
+    assert r["learning"]["best_Q"] <= hist[0]["Q"]
+    for row in r["rows"]:
+        for key in ("a_uniform", "b_metric", "c_learned", "d_odt_u_f", "e_trace"):
+            assert row[key]["n_inverted"] == 0
+            assert row[key]["Q"] > row["lower_bound_Q"]
+        # the metric density concentrates the mesh where f curves: it beats uniform
+        assert row["b_metric"]["Q"] < row["a_uniform"]["Q"]
+    out = results / "figures_learn"
+    assert paper_figures.main(["--smoke", "--only", "learn_density", "--out", str(out)]) == 0
+    assert matplotlib.image.imread(out / "learn_density.png").ndim == 3
 
 
 def test_unknown_experiment():

@@ -18,8 +18,11 @@ import diffmesh as dm
 SQ = dm.unit_square()
 STEPS = 20
 
-FAST = [("odt", "odt-fixed-point"), ("odt", "lbfgs"), ("cvt", "cvt-lloyd"), ("cvt", "lbfgs")]
+# CI: the fixed points of both energies and ODT's L-BFGS (the CVT L-BFGS run, 44 s, is
+# slow: the safeguarded L-BFGS's float32 path is the same code for both energies)
+FAST = [("odt", "odt-fixed-point"), ("odt", "lbfgs"), ("cvt", "cvt-lloyd")]
 SLOW = [
+    ("cvt", "lbfgs"),
     ("odt", "fixed-point"),
     ("odt", "bfgs"),
     ("odt", "nonlinear-cg"),

@@ -123,8 +123,37 @@ def test_interpolation_error_l2_converges_with_degree():
     vals = [float(dm.interpolation_error(mesh, f, 2, quad_degree=d)) for d in (2, 6, 12, 20)]
     errs = [abs(v - vals[-1]) for v in vals[:-1]]
     assert errs[0] > errs[1] > errs[2]
-    with pytest.raises(ValueError, match="`p`"):
-        dm.interpolation_error(mesh, f, 3)
+    for bad in (0.5, 0, -1, float("nan"), True):
+        with pytest.raises(ValueError, match="`p`"):
+            dm.interpolation_error(mesh, f, bad)
+
+
+def test_interpolation_error_any_p_against_scipy_dblquad():
+    """$L^p$ for $p = 3, 4$ and $1.5$ against an adaptive scipy quadrature of
+    $|f - f_I|^p$ over each triangle (f_I from the barycentric coordinates in NumPy)."""
+    from scipy.integrate import dblquad
+
+    pts = np.array([[0.0, 0.0], [1.0, 0.1], [0.2, 0.9], [1.1, 1.0], [0.6, 0.4]])
+    mesh = dm.delaunay(pts)
+    f = lambda x: np.sum(np.asarray(x) ** 2, axis=-1)  # noqa: E731
+    tris = np.asarray(mesh.triangles)
+    for p in (3.0, 4, 1.5):
+        total = 0.0
+        for t in tris:
+            a, b, c = pts[t]
+            m = np.array([b - a, c - a]).T
+            fv = f(pts[t])
+
+            def integrand(s, r, a=a, m=m, fv=fv, p=p):  # (r, s): the reference triangle
+                x = a + m @ np.array([r, s])
+                fi = fv[0] * (1 - r - s) + fv[1] * r + fv[2] * s
+                return abs(fi - f(x)) ** p
+
+            val, _ = dblquad(integrand, 0, 1, 0, lambda r: 1 - r, epsabs=1e-14, epsrel=1e-12)
+            total += val * abs(np.linalg.det(m))
+        want = total ** (1 / p)
+        got = float(dm.interpolation_error(mesh, dm.SquaredNorm(), p, quad_degree=12))
+        assert got == pytest.approx(want, rel=1e-8 if p != 1.5 else 1e-4), p
 
 
 def test_metrics_are_jittable():

@@ -81,8 +81,19 @@ def test_lbfgs_reaches_lloyd_energy_in_fewer_iterations(square_mesh):
     assert reach[0] < 50
 
 
-@pytest.mark.parametrize("domain_fn", [dm.l_shape, dm.square_with_hole], ids=["L", "hole"])
-@pytest.mark.parametrize("energy", ["odt", "cvt"])
+@pytest.mark.parametrize(
+    "energy, domain_fn",
+    [
+        ("odt", dm.l_shape),
+        ("odt", dm.square_with_hole),
+        ("cvt", dm.l_shape),
+        # 96 s (its 8-part clip compiles); CI runs the hole's CVT config through the CLI
+        # (test_cli.py::test_every_config_runs_small[cvt_hole]) and checks its cut cells
+        # against shapely (test_polygon_clip.py)
+        pytest.param("cvt", dm.square_with_hole, marks=pytest.mark.slow),
+    ],
+    ids=["odt-L", "odt-hole", "cvt-L", "cvt-hole"],
+)
 def test_nonconvex_domains(domain_fn, energy):
     domain = domain_fn()
     mesh = dm.initial_mesh(domain, 300, kind="random", seed=1)

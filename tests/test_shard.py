@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -131,9 +132,50 @@ def test_sharded_optimize_equals_single_device(report):
     assert report["solve_steps"] == [5, 5]
 
 
-def test_cvt_refuses_a_padded_mesh_with_the_reason(report):
-    msg = report["cvt_padding_error"]
-    assert msg is not None and "padding triangles" in msg and "CVT" in msg
+def test_cvt_energy_on_a_padded_mesh_equals_single_device(report):
+    assert report["cvt_padded"] > 0  # the keys e_cvt, g_cvt: the test above
+
+
+@pytest.mark.slow  # 50 s more in the subprocess; the kernels are checked below in CI
+def test_cvt_lloyd_on_a_padded_mesh_equals_the_unpadded_run():
+    mesh, _ = dm.flip_to_delaunay(dm.initial_mesh(dm.unit_square(), 200, kind="random", seed=2))
+    padded = dm.pad_mesh(mesh, mesh.n_triangles + 3)
+    opts = dict(domain=dm.unit_square(), max_steps=5, rtol=1e-15)
+    s0 = dm.optimize(mesh, "cvt", "cvt-lloyd", **opts)
+    s1 = dm.optimize(padded, "cvt", "cvt-lloyd", **opts)
+    assert s0.n_steps == s1.n_steps == 5
+    np.testing.assert_allclose(np.asarray(s1.mesh.points), np.asarray(s0.mesh.points), atol=1e-14)
+    stripped = dm.strip_padding(s1.mesh)
+    assert np.array_equal(np.asarray(stripped.triangles), np.asarray(s0.mesh.triangles))
+
+
+@pytest.mark.parametrize(
+    "domain_fn, algorithm",
+    [
+        (dm.unit_square, "fan"),
+        pytest.param(dm.unit_square, "polygon", marks=pytest.mark.slow),
+        pytest.param(dm.l_shape, "fan", marks=pytest.mark.slow),  # the polygon clip
+    ],
+    ids=["square-fan", "square-polygon", "L-fan"],
+)
+def test_cvt_kernels_ignore_padding_triangles(domain_fn, algorithm):
+    """In this process (one device): `pad_mesh` rows change no CVT energy, gradient or
+    Lloyd update, in the fan (convex and non-convex clip) and the polygon algorithm
+    (`vertex_rings`). CI runs the fan on the square (about 35 s: the cases compile for
+    two triangle counts each); the others are slow."""
+    domain = domain_fn()
+    mesh, _ = dm.flip_to_delaunay(dm.initial_mesh(domain, 90, kind="random", seed=5))
+    padded = dm.pad_mesh(mesh, mesh.n_triangles + 3)
+    assert padded.n_triangles == mesh.n_triangles + 3
+    cvt = dm.CVTEnergy(domain=domain, algorithm=algorithm)
+    e0, g0 = jax.value_and_grad(cvt)(mesh.points, mesh)
+    e1, g1 = jax.value_and_grad(cvt)(padded.points, padded)
+    assert np.isfinite(float(e1)) and np.all(np.isfinite(np.asarray(g1)))
+    np.testing.assert_allclose(float(e1), float(e0), rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(g1), np.asarray(g0), rtol=1e-11, atol=1e-15)
+    np.testing.assert_allclose(
+        np.asarray(cvt.update(padded)), np.asarray(cvt.update(mesh)), atol=1e-13
+    )
 
 
 def test_two_processes_equal_one_process_with_four_devices(two_processes, folder):

@@ -4,8 +4,8 @@ as argument, also saves there the meshes (`meshes.npz`) and the four-device resu
 `shard_common` (`four_devices.npz`), which tests/scripts/multiprocess_check.py must
 reproduce with two processes.
 
-The ODT checks use a mesh whose triangle count is not a multiple of 4 (`shard_mesh`
-pads it); the CVT checks one whose count is (the CVT kernels do not take padding yet).
+The ODT and CVT checks use a mesh whose triangle count is not a multiple of 4
+(`shard_mesh` pads it).
 """
 
 import json
@@ -83,19 +83,11 @@ out = {
     "solve_steps": [int(single["solve_steps"]), int(multi["solve_steps"])],
 }
 
-# -- CVT: a triangle count that divides by 4 --------------------------------------------------
-for n in range(300, 400):
-    even = dm.initial_mesh(dm.unit_square(), n, kind="random", seed=3)
-    if even.n_triangles % 4 == 0:
-        break
-even, _ = dm.flip_to_delaunay(even)
+# -- CVT on the same padded mesh: energy and gradient ----------------------------------------
+dmesh, _ = dm.flip_to_delaunay(moved)
 cvt = dm.CVTEnergy(domain=dm.unit_square())
 cvt_work = jax.jit(lambda m: jax.value_and_grad(cvt)(m.points, m))
-(e1, g1), (e4, g4) = cvt_work(even), cvt_work(dm.shard_mesh(even))
+(e1, g1), (e4, g4) = cvt_work(dmesh), cvt_work(dm.shard_mesh(dmesh))
 out["rel"]["e_cvt"], out["rel"]["g_cvt"] = rel(e4, e1), rel(g4, g1)
-try:
-    dm.make_optimizer(sharded_moved, "cvt", domain=dm.unit_square())
-    out["cvt_padding_error"] = None
-except ValueError as err:
-    out["cvt_padding_error"] = str(err)
+out["cvt_padded"] = int(dm.shard_mesh(dmesh).n_triangles - dmesh.n_triangles)
 print(json.dumps(out))
