@@ -10,4 +10,4 @@ from ._cli import main
 
 if __name__ == "__main__":
     argv = sys.argv[1:]
-    raise SystemExit(main(argv if argv else ["run"]))
+    raise SystemExit(main(argv if argv else ["run"], program=True))

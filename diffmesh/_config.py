@@ -1,17 +1,23 @@
-"""Experiment configs: OmegaConf structured configs, validated before any work.
+"""Experiment configs: structured configs in Hydra's ConfigStore, validated before any work.
 
-A run is described by one `RunConfig` with a group per concern (`domain`, `mesh`, `rho`,
-`u`, `solver`, `output`). YAML files and `key=value` overrides are merged onto the
-defaults; an unknown key, a wrong type or a value outside the allowed set raises
-`ConfigError` naming the key and what is allowed.
+A run is described by one `RunConfig` with a node per concern (`domain`, `mesh`, `rho`,
+`u`, `solver`, `output`). `register_configs` stores it in Hydra's `ConfigStore` as the
+primary config `diffmesh`, with a Hydra config group for each node that has a selector
+(`domain=disk` picks `domain.name`; `mesh`, `rho`, `u`, `solver` likewise, see `GROUPS`).
+`load_config` composes it with Hydra (the schema, the group choices, an optional YAML file,
+then `key=value` overrides in Hydra's override grammar); an unknown key, a wrong type or a
+value outside the allowed set raises `ConfigError` naming the key and what is allowed.
+Hydra itself is imported only when a config is composed.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import difflib
-import itertools
+import functools
 import os
+import pickle
+import re
 import typing
 from dataclasses import dataclass, field
 
@@ -96,6 +102,7 @@ def _solver_config():
         (f.name, hints[f.name], field(default=f.default)) for f in dataclasses.fields(SolverOptions)
     ]
     cls = dataclasses.make_dataclass("SolverConfig", own + opts)
+    cls.__module__ = __name__  # pickled by reference (Hydra's launchers pickle configs)
     cls.__doc__ = (
         "Energy, method, iterations per compiled `chunk`, and the fields of "
         "`diffmesh.SolverOptions` (same names, defaults and checks)."
@@ -170,63 +177,293 @@ def _allowed_keys(node_cls, prefix: str) -> list[str]:
 ALLOWED_KEYS = tuple(_allowed_keys(RunConfig, ""))
 
 
+def _unknown_key(key: str) -> str:
+    close = difflib.get_close_matches(key, ALLOWED_KEYS, n=3)
+    section = key.rsplit(".", 1)[0] + "." if "." in key else ""
+    siblings = [
+        k for k in ALLOWED_KEYS if k.startswith(section) and k.count(".") == section.count(".")
+    ]
+    hint = f" Did you mean {', '.join(close)}?" if close else ""
+    return f"unknown config key {key!r}.{hint} Allowed here: {', '.join(siblings)}."
+
+
 def _explain(e: OmegaConfBaseException) -> str:
     key = getattr(e, "full_key", None) or ""
     msg = str(e).splitlines()[0]
     if "Key" in type(e).__name__ or "not in struct" in msg:
-        close = difflib.get_close_matches(key, ALLOWED_KEYS, n=3)
-        section = key.rsplit(".", 1)[0] + "." if "." in key else ""
-        siblings = [
-            k for k in ALLOWED_KEYS if k.startswith(section) and k.count(".") == section.count(".")
-        ]
-        hint = f" Did you mean {', '.join(close)}?" if close else ""
-        return f"unknown config key {key!r}.{hint} Allowed here: {', '.join(siblings)}."
+        return _unknown_key(key)
     return f"bad value for config key {key!r}: {msg}"
 
 
-def _split_override(item: str) -> tuple[str, str]:
-    if "=" not in item:
-        raise ConfigError(f"override {item!r} is not of the form key=value.")
-    key, value = item.split("=", 1)
-    key = key.strip().lstrip("+")
-    if not key:
-        raise ConfigError(f"override {item!r} has an empty key.")
-    return key, value
+# -- Hydra: the ConfigStore, the override grammar, composition --------------------------
+
+CONFIG_NAME = "diffmesh"
+"""The primary config in Hydra's ConfigStore: `RunConfig`, its groups, the YAML file."""
+
+GROUPS = {
+    "domain": ("name", DOMAINS),
+    "mesh": ("kind", MESH_KINDS),
+    "rho": ("kind", DENSITIES),
+    "u": ("kind", CONVEX),
+    "solver": ("energy", ENERGIES),
+}
+"""Hydra config groups: `domain=disk` chooses the option `disk` of group `domain`, the
+node with `domain.name=disk` and the other fields at their defaults (a YAML file and the
+`key=value` overrides then apply on top). Group: (the key it selects, its options)."""
+
+_NODES = {
+    "domain": DomainConfig,
+    "mesh": MeshConfig,
+    "rho": DensityConfig,
+    "u": ConvexConfig,
+    "solver": SolverConfig,
+}
+_SCHEMA, _FILE = "_diffmesh_schema", "_diffmesh_file"
+
+_HYDRA_SETTINGS = {
+    # the jobs of a multirun write into their own folders, never change the working
+    # directory, and leave no `.hydra/` folder or log file there (run_experiment refuses
+    # a non-empty folder); the job folder is `NNN-<its overrides>` under hydra.sweep.dir
+    "output_subdir": None,
+    "job": {
+        "chdir": False,
+        "config": {"override_dirname": {"exclude_keys": ["output.quiet"]}},
+    },
+    "sweep": {"subdir": "${diffmesh_job_dir:${hydra.job.num},${hydra.job.override_dirname}}"},
+}
+
+
+def job_dir_name(num, overrides: str) -> str:
+    """A multirun job's folder: its number (3 digits) and its overrides, made safe."""
+    slug = re.sub(r"[^A-Za-z0-9._=,+-]", "_", str(overrides))[:120] or "default"
+    return f"{int(num):03d}-{slug}"
+
+
+# registered on import: the launchers' worker processes import this module (through the
+# task function they unpickle) before they resolve hydra.sweep.subdir
+OmegaConf.register_new_resolver("diffmesh_job_dir", job_dir_name, replace=True)
+
+
+def register_configs(file_node=None) -> None:
+    """Store the schema, the groups' options and the primary config `diffmesh` in Hydra's
+    ConfigStore, and `file_node` (a YAML file's content, merged after the group choices
+    and before the overrides) as `_diffmesh_file`."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    if f"{CONFIG_NAME}.yaml" not in cs.repo:
+        cs.store(name=_SCHEMA, node=RunConfig)
+        for group, (key, options) in GROUPS.items():
+            for option in options:
+                cs.store(group=group, name=option, node=_NODES[group](**{key: option}))
+        defaults = [
+            _SCHEMA,
+            *(
+                {group: dataclasses.asdict(RunConfig())[group][key]}
+                for group, (key, _) in GROUPS.items()
+            ),
+            _FILE,
+            "_self_",
+            {"override hydra/job_logging": "none"},
+            {"override hydra/hydra_logging": "none"},
+        ]
+        cs.store(name=CONFIG_NAME, node={"defaults": defaults, "hydra": _HYDRA_SETTINGS})
+    cs.store(name=_FILE, node=file_node if file_node is not None else {})
+
+
+def parse_overrides(overrides) -> list:
+    """Hydra's parse of each `key=value` (`ConfigError` naming a malformed one)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    parser = OverridesParser.create()
+    parsed = []
+    for item in overrides:
+        try:
+            parsed.extend(parser.parse_overrides([item]))
+        except HydraException as e:
+            raise ConfigError(f"malformed override {item!r}: {_one_line(e)}") from None
+    return parsed
+
+
+def _one_line(e) -> str:
+    return " ".join(str(e).split())
+
+
+def _values(o) -> list[str]:
+    if o.is_sweep_override():
+        if not o.is_discrete_sweep():
+            return []  # interval(...): a sweeper plugin's business
+        return list(o.sweep_string_iterator())
+    return [o.get_value_element_as_str()]
+
+
+def _load_file(path) -> DictConfig:
+    if not os.path.isfile(path):
+        raise ConfigError(
+            f"config file {str(path)!r} does not exist (the optional first argument "
+            "is a YAML file; the others are key=value overrides)."
+        )
+    try:
+        loaded = OmegaConf.load(path)
+    except Exception as e:  # yaml errors
+        raise ConfigError(f"config file {str(path)!r} is not valid YAML: {e}") from e
+    if not isinstance(loaded, DictConfig):
+        raise ConfigError(f"config file {str(path)!r} must hold a mapping of keys.")
+    return loaded
+
+
+_SECTIONS = {
+    f.name for f in dataclasses.fields(RunConfig) if dataclasses.is_dataclass(f.default_factory)
+}
+
+
+def _check_file_keys(node: DictConfig, prefix: str = "") -> None:
+    """Unknown keys of a YAML file (Hydra composes the top level untyped, so it would keep
+    them); `hydra` and `defaults` at the top are Hydra's own."""
+    for key in node.keys():
+        full = f"{prefix}{key}"
+        if not prefix and key in ("hydra", "defaults"):
+            continue
+        if full not in ALLOWED_KEYS:
+            raise ConfigError(_unknown_key(str(full)))
+        value = node._get_node(key)
+        if full in _SECTIONS and isinstance(value, DictConfig) and not value._is_none():
+            _check_file_keys(value, full + ".")
+
+
+def prepare(
+    path: str | os.PathLike | None, overrides, *, multirun: bool = False
+) -> tuple[list[str], str | None]:
+    """Check the overrides (keys, group options) and register the configs (with the YAML
+    file at `path`) for Hydra; returns the overrides to compose with and the file's
+    content as YAML (after the group choices of the command line took its selectors).
+
+    `hydra.*` and `hydra/...` overrides pass through to Hydra. A sweep (`a=1,2`,
+    `range(...)`) is refused unless `multirun`.
+    """
+    out = []
+    chosen = set()
+    for item, o in zip(overrides, parse_overrides(overrides), strict=True):
+        if o.is_hydra_override():
+            out.append(item)
+            continue
+        key = o.key_or_group
+        if o.package is not None or o.is_delete():
+            raise ConfigError(
+                f"override {item!r}: deleting keys (~key) and packages (@pkg) are not supported."
+            )
+        if o.is_sweep_override() and not multirun:
+            raise ConfigError(
+                f"override {item!r} is a sweep: run it with `diffmesh run -m` (a multirun)."
+            )
+        if key in GROUPS:
+            options = GROUPS[key][1]
+            try:
+                values = _values(o)
+            except Exception as e:  # glob(...) over a group: not supported here
+                raise ConfigError(f"override {item!r}: {_one_line(e)}") from None
+            for value in values:
+                if value not in options:
+                    raise ConfigError(
+                        f"config group {key!r}: {value!r} is not one of {list(options)} "
+                        f"(the option sets {key}.{GROUPS[key][0]})."
+                    )
+            chosen.add(key)
+        elif key not in ALLOWED_KEYS:
+            raise ConfigError(_unknown_key(key))
+        # a key of the schema is there already: `+key=value` means `key=value`
+        out.append(item.lstrip("+"))
+    file_node = None
+    if path is not None:
+        file_node = _load_file(path)
+        _check_file_keys(file_node)
+        for group in chosen:  # a group chosen on the command line wins over the file
+            node = file_node.get(group)
+            if isinstance(node, DictConfig) and GROUPS[group][0] in node:
+                del node[GROUPS[group][0]]
+    try:
+        register_configs(file_node)
+        file_yaml = None if file_node is None else OmegaConf.to_yaml(file_node)
+    except Exception as e:  # a YAML mapping that is no config (odd keys)
+        raise ConfigError(f"config file {str(path)!r}: {hydra_message(e)}") from None
+    return out, file_yaml
+
+
+def hydra_message(e: BaseException) -> str:
+    """A composition error from Hydra as one line, naming the key where OmegaConf does."""
+    cause = e
+    while cause is not None:
+        if isinstance(cause, OmegaConfBaseException) and getattr(cause, "full_key", None):
+            return _explain(cause)
+        cause = cause.__cause__ or cause.__context__
+    return _one_line(e)
+
+
+def _compose(overrides: list[str]) -> DictConfig:
+    from hydra import compose, initialize
+    from hydra.core.global_hydra import GlobalHydra
+
+    if GlobalHydra.instance().is_initialized():  # inside a multirun's job
+        return compose(CONFIG_NAME, overrides)
+    with initialize(version_base=None, config_path=None):
+        return compose(CONFIG_NAME, overrides)
+
+
+@functools.lru_cache(maxsize=16)
+def _composed(file_yaml: str | None, choices: tuple[str, ...]) -> bytes:
+    """Hydra's composition of the defaults list (the schema, the group `choices`, the
+    file), before the value overrides, pickled: a Hydra composition takes a few tenths of
+    a second, unpickling a copy of this one a millisecond (a deepcopy takes tens)."""
+    register_configs(None if file_yaml is None else OmegaConf.create(file_yaml))
+    return pickle.dumps(_compose(list(choices)))
 
 
 def load_config(path: str | os.PathLike | None = None, overrides=()) -> DictConfig:
-    """The validated config: defaults, then the YAML file at `path`, then `key=value`
-    overrides.
+    """The validated config, composed by Hydra: the schema with its group choices, then
+    the YAML file at `path`, then the `key=value` overrides (Hydra's override grammar;
+    `domain=disk` chooses a group option, see `GROUPS`). The same composition as the jobs
+    of `diffmesh run -m`: Hydra's defaults list, then Hydra's own application of the
+    overrides (`ConfigLoaderImpl._apply_overrides_to_config`), in order.
 
-    **Raises:** `ConfigError` for a missing or unreadable file, an unknown key, a value
-    of the wrong type or outside the allowed set.
+    **Raises:** `ConfigError` for a missing or unreadable file, an unknown key or group
+    option, a malformed override, a value of the wrong type or outside the allowed set.
     """
-    cfg = OmegaConf.structured(RunConfig)
-    OmegaConf.set_struct(cfg, True)
+    from hydra._internal.config_loader_impl import ConfigLoaderImpl
+
+    items, file_yaml = prepare(path, list(overrides))
+    parsed = parse_overrides(items)
+    for item, o in zip(items, parsed, strict=True):
+        if o.is_hydra_override():
+            raise ConfigError(
+                f"override {item!r} is a Hydra setting: it applies to a multirun "
+                "(`diffmesh run -m`)."
+            )
+    choices = tuple(i for i, o in zip(items, parsed, strict=True) if o.key_or_group in GROUPS)
+    values = [o for o in parsed if o.key_or_group not in GROUPS]
     try:
-        if path is not None:
-            if not os.path.isfile(path):
-                raise ConfigError(
-                    f"config file {str(path)!r} does not exist (the optional first argument "
-                    "is a YAML file; the others are key=value overrides)."
-                )
-            try:
-                loaded = OmegaConf.load(path)
-            except Exception as e:  # yaml errors
-                raise ConfigError(f"config file {str(path)!r} is not valid YAML: {e}") from e
-            if not isinstance(loaded, DictConfig):
-                raise ConfigError(f"config file {str(path)!r} must hold a mapping of keys.")
-            cfg = OmegaConf.merge(cfg, loaded)
-        dotlist = []
-        for item in overrides:
-            key, value = _split_override(item)
-            dotlist.append(f"{key}={value}")
-        if dotlist:
-            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(dotlist))
-    except OmegaConfBaseException as e:
-        raise ConfigError(_explain(e)) from None
+        cfg = pickle.loads(_composed(file_yaml, choices))
+        OmegaConf.set_struct(cfg, True)
+        ConfigLoaderImpl._apply_overrides_to_config(values, cfg)
+    except ConfigError:
+        raise
+    except Exception as e:  # Hydra's and OmegaConf's composition errors
+        raise ConfigError(hydra_message(e)) from None
     validate_config(cfg)
     return cfg
+
+
+def expand_sweep(overrides) -> list[list[str]]:
+    """The jobs of a sweep as Hydra's basic sweeper runs them: the cartesian product of
+    comma-separated values (and `range(...)`), in order; lists stay whole:
+    `["mesh.n=1,2", "solver.method=a,b"]` gives four override lists."""
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.errors import HydraException
+
+    try:
+        return BasicSweeper.split_arguments(parse_overrides(list(overrides)), None)[0]
+    except HydraException as e:
+        raise ConfigError(f"sweep {' '.join(overrides)!r}: {_one_line(e)}") from None
 
 
 def validate_config(cfg: DictConfig) -> None:
@@ -332,41 +569,3 @@ def build_convex(cfg: DictConfig):
         except ValueError as e:
             raise ConfigError(f"config key 'u.H': {e}") from None
     return ExpSquaredNorm(float(u.scale))
-
-
-# -- sweeps -------------------------------------------------------------------------------
-
-
-def _split_top_level(value: str) -> list[str]:
-    """Split `a,b,[c,d]` on the commas outside brackets and quotes."""
-    parts, depth, cur, quote = [], 0, [], None
-    for ch in value:
-        if quote:
-            cur.append(ch)
-            quote = None if ch == quote else quote
-        elif ch in "'\"":
-            quote = ch
-            cur.append(ch)
-        elif ch in "[{(":
-            depth += 1
-            cur.append(ch)
-        elif ch in "]})":
-            depth -= 1
-            cur.append(ch)
-        elif ch == "," and depth == 0:
-            parts.append("".join(cur))
-            cur = []
-        else:
-            cur.append(ch)
-    parts.append("".join(cur))
-    return parts
-
-
-def expand_sweep(overrides) -> list[list[str]]:
-    """The cartesian product of comma-separated override values, in order:
-    `["mesh.n=1,2", "solver.method=a,b"]` gives four override lists."""
-    axes = []
-    for item in overrides:
-        key, value = _split_override(item)
-        axes.append([f"{key}={v}" for v in _split_top_level(value)])
-    return [list(combo) for combo in itertools.product(*axes)] if axes else [[]]

@@ -33,7 +33,13 @@ def test_configs_exist():
     assert len(CONFIGS) >= 6
 
 
-@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.stem)
+# cvt_hole is slow (89 s: its 8-part clip compiles); the L-shape config runs the same
+# polygon clip in CI, and tests/test_polygon_clip.py checks the hole's flags
+@pytest.mark.parametrize(
+    "path",
+    [pytest.param(p, marks=pytest.mark.slow) if p.stem == "cvt_hole" else p for p in CONFIGS],
+    ids=lambda p: p.stem,
+)
 def test_every_config_runs_small(path, tmp_path, capsys):
     out = tmp_path / "run"
     code = main(["run", str(path), *SMALL, "output.figures=false", f"output_dir={out}"])
@@ -120,6 +126,7 @@ def test_inconsistent_method_and_energy_exit_2(capsys):
     assert "solver.method" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # 60 s: four real jobs; test_sweep_dir_holds_a_folder_per_job_and_the_summary covers the folders and summary in CI
 def test_sweep_writes_one_folder_per_combination_and_a_summary(tmp_path, capsys):
     root = tmp_path / "sweep"
     code = main(
@@ -209,3 +216,130 @@ def test_load_config_errors_are_config_errors():
         load_config(None, ["output_dirr=x"])
     cfg = load_config(None, ["rho.kind=gaussian_bumps", "rho.centers=[[0.2,0.3],[0.7,0.7]]"])
     assert np.asarray(cfg.rho.centers).shape == (2, 2)
+
+
+# -- Hydra: groups, multirun, launchers, bad input --------------------------------------
+
+
+def test_group_option_chooses_the_node_and_a_file_keeps_its_other_keys(tmp_path, capsys):
+    assert load_config(None, ["domain=disk"]).domain.name == "disk"
+    assert (
+        load_config(None, ["rho=gaussian_bumps", "u=quadratic_form"]).rho.kind == "gaussian_bumps"
+    )
+    p = tmp_path / "c.yaml"
+    p.write_text("domain: {name: unit_square, radius: 2.0}\nsolver: {energy: cvt}\n")
+    cfg = load_config(p, ["domain=disk"])  # the command line wins over the file's choice
+    assert (cfg.domain.name, cfg.domain.radius, cfg.solver.energy) == ("disk", 2.0, "cvt")
+    assert load_config(p, ["domain.name=l_shape"]).domain.name == "l_shape"
+    assert load_config(p).domain.name == "unit_square"
+    from omegaconf import OmegaConf
+
+    assert main(["config", "domain=disk", "mesh.n=99"]) == 0
+    printed = OmegaConf.create(capsys.readouterr().out)
+    assert (printed.domain.name, printed.mesh.n) == ("disk", 99) and "hydra" not in printed
+
+
+@pytest.mark.parametrize(
+    "args, named",
+    [
+        (["domain=circle"], ["domain", "circle", "l_shape"]),  # a group option
+        (["-m", "mesh.n=range(1,"], ["mesh.n=range(1,"]),  # a malformed sweep
+        (["-m", "mesh.n=1,,2"], ["mesh.n=1,,2"]),
+        (["mesh.n=60,80"], ["mesh.n=60,80", "-m"]),  # a sweep without -m
+        (["-m", "mesh.n=60,80", "hydra/launcher=nope"], ["launcher", "nope", "basic"]),
+        (["-m", "mesh.n=60,80", "hydra/sweeper=nope"], ["sweeper", "nope", "basic"]),
+        (["-m", "mesh.n=60,abc"], ["mesh.n"]),  # one bad job: none runs
+        (["-m", "mesh.n=60,80", "hydra.sweep.nope=1"], ["hydra.sweep.nope"]),
+        (["~mesh.n"], ["~mesh.n"]),
+    ],
+)
+def test_bad_hydra_input_exits_2_naming_it(args, named, tmp_path, capsys):
+    out = tmp_path / "x"
+    code = main(["run", *args, f"output_dir={out}"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.startswith("config error:") and "Traceback" not in err
+    for word in named:
+        assert word in err, (word, err)
+    assert not out.exists()
+
+
+def test_sweep_dir_holds_a_folder_per_job_and_the_summary(tmp_path, capsys):
+    root = tmp_path / "sweep"
+    run = ["run", "-m", *SMALL, "output.figures=false", "mesh.seed=0,1"]
+    assert main([*run, f"hydra.sweep.dir={root}"]) == 0, capsys.readouterr().err
+    out = capsys.readouterr().out
+    assert f"2 runs (basic launcher); summary written to {root / 'summary.csv'}" in out
+    jobs = sorted(p.name for p in root.iterdir() if p.is_dir())
+    assert [j[:4] for j in jobs] == ["000-", "001-"] and "mesh.seed=1" in jobs[1]
+    for j in jobs:  # today's files, and nothing of Hydra's in the job folders
+        assert {p.name for p in (root / j).iterdir()} == RUN_FILES - {"initial.png", "mesh.png"}
+        cfg = load_config(root / j / "config.yaml")
+        assert cfg.output_dir == str(root / j)
+    with open(root / "summary.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["run"], r["status"], r["mesh.seed"]) for r in rows] == [
+        (jobs[0], "ok", "0"),
+        (jobs[1], "ok", "1"),
+    ]
+
+
+def test_joblib_launcher_runs_jobs_in_two_workers(tmp_path, capsys):
+    pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
+    root = tmp_path / "sweep"
+    code = main(
+        [
+            "run",
+            "-m",
+            "-q",
+            *SMALL,
+            "output.figures=false",
+            "rho.value=1,-1",  # the second job fails in its worker: marked, the other goes on
+            "hydra/launcher=joblib",
+            "hydra.launcher.n_jobs=2",
+            f"hydra.sweep.dir={root}",
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 1, err
+    with open(root / "summary.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["status"].split(":")[0] for r in rows] == ["ok", "failed"]
+    assert "negative" in rows[1]["status"]
+    assert rows[0]["iterations"] == "15" and (root / rows[0]["run"] / "mesh.vtu").is_file()
+
+
+def test_compilation_cache_is_on_by_default_with_an_opt_out(tmp_path, monkeypatch):
+    import jax
+
+    from diffmesh._cli import compilation_cache_dir, enable_compilation_cache
+
+    home = os.path.join(os.path.expanduser("~"), ".cache", "diffmesh", "jax")
+    assert compilation_cache_dir({}) == home
+    assert compilation_cache_dir({"JAX_COMPILATION_CACHE_DIR": "/j"}) == "/j"
+    assert (
+        compilation_cache_dir({"DIFFMESH_JAX_CACHE": "/d", "JAX_COMPILATION_CACHE_DIR": "/j"})
+        == "/d"
+    )
+    for off in ("off", "0", "false"):
+        assert compilation_cache_dir({"DIFFMESH_JAX_CACHE": off}) is None
+    names = (
+        "jax_compilation_cache_dir",
+        "jax_enable_compilation_cache",
+        "jax_persistent_cache_min_compile_time_secs",
+    )
+    before = {name: getattr(jax.config, name) for name in names}
+    monkeypatch.setenv("DIFFMESH_JAX_CACHE", str(tmp_path))
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", "unused")
+    monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.25")
+    try:
+        assert enable_compilation_cache() == str(tmp_path)
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path)
+        assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(tmp_path)  # for the workers
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.25
+        monkeypatch.setenv("DIFFMESH_JAX_CACHE", "off")
+        assert enable_compilation_cache() is None
+        assert not jax.config.jax_enable_compilation_cache
+    finally:
+        for name, value in before.items():
+            jax.config.update(name, value)

@@ -4,7 +4,8 @@ and failed jobs in `summary.csv`, and progress is printed as plain lines without
 terminal (with a `compiling…` phase).
 
 The signal tests start `python -m diffmesh` as a program; they share one persistent JAX
-compilation cache, so only the first pays the compilation.
+compilation cache (the program's own, on by default, here in a temporary folder through
+`DIFFMESH_JAX_CACHE`), so only the first pays the compilation.
 """
 
 import csv
@@ -16,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -43,18 +45,20 @@ MESSAGE = re.compile(
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
     e = dict(os.environ)
-    e["JAX_COMPILATION_CACHE_DIR"] = str(tmp_path_factory.mktemp("jax-cache"))
+    e.pop("JAX_COMPILATION_CACHE_DIR", None)
+    e["DIFFMESH_JAX_CACHE"] = str(tmp_path_factory.mktemp("jax-cache"))
     return e
 
 
 class _Program:
     """`python -m diffmesh run ...` with stdout and stderr read by threads, line by line."""
 
-    def __init__(self, args, cwd, env):
+    def __init__(self, args, cwd, env, new_session=False):
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "diffmesh", "run", *args],
             cwd=cwd,
             env=env,
+            start_new_session=new_session,  # a process group of its own (Ctrl-C's target)
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -142,6 +146,8 @@ def test_sigint_mid_run_writes_partial_results_and_exits_130(tmp_path, env):
     assert m.group(4) == str(out)
     _check_partial_results(out, int(m.group(2)), 100000)
     assert any("interrupted after" in line for line in p.out)  # the summary, on stdout
+    # the program turned the persistent compilation cache on by itself
+    assert any(Path(env["DIFFMESH_JAX_CACHE"]).iterdir())
 
 
 def test_sigterm_early_in_the_run_writes_partial_results_quietly(tmp_path, env):
@@ -275,3 +281,33 @@ def test_keyboard_interrupt_outside_a_run_exits_130(capsys, monkeypatch):
         pytest.fail("KeyboardInterrupt escaped `main`")
     assert code == 130
     assert capsys.readouterr().err == "interrupted\n"
+
+
+@pytest.mark.slow  # three processes compile the loop: about a minute on a busy 2-core machine
+def test_ctrl_c_stops_a_joblib_multirun_and_starts_no_other_job(tmp_path, env):
+    pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
+    root = tmp_path / "sweep"
+    args = [*LONG, "mesh.seed=0,1,2", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2"]
+    p = _Program(["-m", *args, f"hydra.sweep.dir={root}"], tmp_path, env, new_session=True)
+
+    def both_running():
+        return all(any(f"[{k}/3]" in x and "iteration" in x for x in p.err) for k in (1, 2))
+
+    p.wait_until(both_running, "progress of the two workers' jobs")
+    os.killpg(p.proc.pid, signal.SIGINT)  # what Ctrl-C does: the command and its workers
+    code = p.finish()
+    assert code == 130, "\n".join(p.err)
+    assert "Traceback" not in "\n".join(p.err)
+    assert p.err[-1] == f"interrupted by SIGINT; summary of 3 runs in {root / 'summary.csv'}"
+    with open(root / "summary.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["mesh.seed"], r["status"], r["result"]) for r in rows] == [
+        ("0", "interrupted", "interrupted"),
+        ("1", "interrupted", "interrupted"),
+        ("2", "interrupted", "not started"),
+    ]
+    for r in rows[:2]:
+        _check_partial_results(root / r["run"], int(r["iterations"]), 100000)
+    assert sorted(x.name for x in root.iterdir()) == sorted(
+        [rows[0]["run"], rows[1]["run"], "multirun.yaml", "summary.csv"]
+    )  # no folder for the job that did not start, no stop marker left
