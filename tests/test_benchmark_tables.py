@@ -55,6 +55,7 @@ RENDERED = {
         _load("time_to_quality.json")
     ),
     "locate": lambda: _module("bench_locate").table(_load("locate.json")),
+    "implicit": lambda: _module("bench_implicit").table(_load("implicit.json")),
 }
 NOT_BACKED = "Not backed by a results file"
 

@@ -1,21 +1,29 @@
-"""Implicit differentiation of the optimised points (`dm.optimized_points`) against
-finite differences of independent re-runs, entry by entry: a parameter of the convex
-function `u` of the ODT energy, and the density of the CVT energy.
+"""Implicit differentiation of the optimised points (`dm.optimized_points`): against
+central finite differences of re-solving (ODT: a parameter of `u` and of the density;
+CVT: the density), against the dense implicit-function-theorem formula on a tiny mesh
+(`jax.hessian`), across an edge flip, and its failures (an error naming `linear_max_steps`
+when the derivative's linear solve does not converge, the forward solve's result code,
+bad arguments).
 
 The connectivity is frozen in `optimized_points`; the re-runs use `flip="never"` (ODT) or
 check that the connectivity did not change (CVT), so both differentiate the same map.
 """
 
+import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 from helpers import tri_set
 
 import diffmesh as dm
+import diffmesh._implicit as implicit
 from diffmesh import VertexKind as K
 
 
 TIGHT = dict(max_steps=400, rtol=1e-16, gtol=1e-14, fix_boundary=True)
+RESOLVE = dict(rtol=1e-13, atol=1e-15)  # re-solves for finite differences
 
 
 def _compare(jac, fd, *, rel, n_largest=8):
@@ -28,18 +36,35 @@ def _compare(jac, fd, *, rel, n_largest=8):
     np.testing.assert_allclose(jac[top], fd[top], rtol=rel)
 
 
+def _bump(a):
+    return dm.GaussianBumps([[0.4, 0.6]], [0.25], [a])
+
+
+def _resolve_fd(mesh, energy, theta, h):
+    """Central differences of re-solving at the connectivity of `mesh`."""
+    plus = dm.optimized_points(mesh, energy(theta + h), **RESOLVE)
+    minus = dm.optimized_points(mesh, energy(theta - h), **RESOLVE)
+    return (np.asarray(plus) - np.asarray(minus)) / (2 * h)
+
+
+@pytest.fixture(scope="module")
+def small_mesh():
+    return dm.initial_mesh(dm.unit_square(), 40, kind="jittered", seed=0)
+
+
+@pytest.mark.slow  # 20 s; CI checks the density derivative against re-solves below
 def test_jacobian_in_a_u_parameter_matches_rerun_differences():
     """u(x) = exp(|x|^2 / s): its Hessian varies over the square, so the optimal points
     depend on s. Finite differences of the whole `optimize` loop (L-BFGS in diffmesh's
-    loop, not the BFGS + implicit adjoint of `optimized_points`)."""
+    loop, not the Newton-CG + implicit adjoint of `optimized_points`)."""
     mesh = dm.initial_mesh(dm.unit_square(), 60, kind="jittered", seed=0)
     s0, h = 0.7, 1e-3
 
     def energy(s):
         return dm.ODTEnergy(u=dm.ExpSquaredNorm(s))
 
-    p0 = dm.optimized_points(mesh, energy(s0))
-    jac = np.asarray(jax.jacrev(lambda s: dm.optimized_points(mesh, energy(s)))(s0))
+    p0, jac = jax.jvp(lambda s: dm.optimized_points(mesh, energy(s)), (s0,), (1.0,))
+    jac = np.asarray(jac)
     free = np.asarray(mesh.vertex_kind) == K.INTERIOR
     assert jac.shape == (mesh.n_points, 2)
     assert np.array_equal(jac[~free], np.zeros_like(jac[~free]))  # boundary held fixed
@@ -57,20 +82,192 @@ def test_jacobian_in_a_u_parameter_matches_rerun_differences():
     _compare(jac, (plus - minus) / (2 * h), rel=2e-3)
 
 
+def test_odt_density_derivative_matches_resolve_differences(small_mesh):
+    a0, h = 3.0, 1e-4
+
+    def energy(a):
+        return dm.ODTEnergy(rho=_bump(a))
+
+    final = small_mesh.with_points(dm.optimized_points(small_mesh, energy(a0), **RESOLVE))
+    _, jac = jax.jvp(lambda a: dm.optimized_points(final, energy(a)), (a0,), (1.0,))
+    assert np.abs(jac).max() > 1e-3
+    _compare(jac, _resolve_fd(final, energy, a0, h), rel=1e-4)
+
+
+@pytest.mark.slow
+def test_cvt_density_derivative_matches_resolve_differences(small_mesh):
+    """Slow: compiling the CVT energy's Hessian-vector product takes minutes on one
+    core. From `optimize`'s mesh: from the jittered start the CVT fan energy at frozen
+    (non-Delaunay) connectivity is no good model, and Newton may fail there."""
+    domain = dm.unit_square()
+    a0, h = 3.0, 1e-4
+
+    def energy(a):
+        return dm.CVTEnergy(rho=_bump(a), domain=domain)
+
+    final = dm.optimize(small_mesh, energy(a0), "lbfgs", domain=domain, **TIGHT).mesh
+    _, jac = jax.jvp(lambda a: dm.optimized_points(final, energy(a)), (a0,), (1.0,))
+    assert np.abs(jac).max() > 1e-3
+    _compare(jac, _resolve_fd(final, energy, a0, h), rel=1e-4)
+
+
+def test_matches_the_dense_implicit_formula_on_a_tiny_mesh():
+    """The oracle: $-(\\nabla^2_y E)^{-1}\\,\\partial_\\theta \\nabla_y E$ with the Hessian
+    formed by `jax.hessian` and solved densely, at the returned points; both the
+    forward (`jvp`) and the reverse (`grad` of a scalar) derivative."""
+    mesh = dm.initial_mesh(dm.unit_square(), 24, kind="jittered", seed=3)
+    free = np.flatnonzero(np.asarray(mesh.vertex_kind) == K.INTERIOR)
+    a0 = 2.0
+
+    def energy(a):
+        return dm.ODTEnergy(rho=_bump(a))
+
+    pts, jac = jax.jvp(lambda a: dm.optimized_points(mesh, energy(a)), (a0,), (1.0,))
+
+    def f(y, a):
+        return energy(a)(pts.at[free].set(y.reshape(-1, 2)), mesh)
+
+    y = pts[free].reshape(-1)
+    hess = np.asarray(jax.hessian(f)(y, a0))
+    mixed = np.asarray(jax.jacfwd(jax.grad(f), argnums=1)(y, a0))
+    dense = -np.linalg.solve(hess, mixed).reshape(-1, 2)
+    jac = np.asarray(jac)
+    scale = np.abs(dense).max()
+    assert scale > 1e-3
+    assert np.abs(jac[free] - dense).max() <= 1e-5 * scale
+
+    w = jnp.asarray(np.random.default_rng(0).standard_normal(pts.shape))
+    g = jax.grad(lambda a: jnp.sum(w * dm.optimized_points(mesh, energy(a))))(a0)
+    assert float(g) == pytest.approx(float(np.sum(np.asarray(w)[free] * dense)), rel=1e-5)
+
+
+@pytest.mark.slow
+def test_derivative_across_a_flip_is_each_sides():
+    """ODT with $u = x^2 + t y^2$ on a 30-vertex mesh: `optimize` (with flips) from the
+    same start ends at different connectivities for t = 1.40 and t = 1.45 (an edge
+    flips between them). On each side the implicit derivative is that side's
+    connectivity's (central differences of re-solving with it, and `optimize` keeps
+    that connectivity for t +- h), and the two sides' derivatives differ by far more
+    than one side's derivative changes over the same interval: the jump at the flip."""
+    mesh0 = dm.initial_mesh(dm.unit_square(), 30, kind="jittered", seed=0)
+    h = 1e-4
+
+    def energy(t):
+        return dm.ODTEnergy(u=dm.QuadraticForm([[1.0, 0.0], [0.0, t]]))
+
+    def jvp(mesh, t):
+        return np.asarray(jax.jvp(lambda t: dm.optimized_points(mesh, energy(t)), (t,), (1.0,))[1])
+
+    sides, derivs = {}, {}
+    for t in (1.40, 1.45):
+        mesh = dm.optimize(mesh0, energy(t), "lbfgs", **TIGHT).mesh
+        tris = tri_set(mesh.triangles)
+        for dt in (-h, h):  # the connectivity holds on both sides of t
+            assert (
+                tri_set(dm.optimize(mesh, energy(t + dt), "lbfgs", **TIGHT).mesh.triangles) == tris
+            )
+        derivs[t] = jvp(mesh, t)
+        _compare(derivs[t], _resolve_fd(mesh, energy, t, h), rel=1e-4, n_largest=3)
+        sides[t] = mesh
+    assert tri_set(sides[1.40].triangles) != tri_set(sides[1.45].triangles)
+    # the 1.40 side's branch, continued (frozen) to 1.45: its derivative changes little
+    continued = sides[1.40].with_points(dm.optimized_points(sides[1.40], energy(1.45)))
+    smooth = np.abs(jvp(continued, 1.45) - derivs[1.40]).max()
+    jump = np.abs(derivs[1.45] - derivs[1.40]).max()
+    # measured: jump 1.2e-2 (the largest derivative is 1.0e-2), smooth change 2.9e-4
+    assert jump > 10 * smooth
+
+
+def test_linear_solve_that_does_not_converge_raises_naming_the_option(small_mesh):
+    """Never a wrong number: the derivative's CG stopped by `linear_max_steps` raises
+    with a message naming that option (NaN is refused by lineax inside
+    `ImplicitAdjoint`), while the points themselves come back."""
+    energy = dm.ODTEnergy(rho=_bump(3.0))
+    final = small_mesh.with_points(dm.optimized_points(small_mesh, energy))
+
+    def jac(a, **kw):
+        return jax.jvp(
+            lambda a: dm.optimized_points(final, dm.ODTEnergy(rho=_bump(a)), **kw), (a,), (1.0,)
+        )
+
+    with pytest.raises(Exception, match="linear_max_steps"):
+        jax.block_until_ready(jac(3.0, linear_max_steps=2))
+    pts = dm.optimized_points(final, energy, linear_max_steps=2)
+    assert np.all(np.isfinite(np.asarray(pts)))
+
+
+def test_forward_failure_raises_or_returns_its_result(small_mesh):
+    energy = dm.ODTEnergy(rho=_bump(3.0))
+    with pytest.raises(Exception, match="max_steps"):
+        jax.block_until_ready(dm.optimized_points(small_mesh, energy, max_steps=1))
+    sol = dm.optimized_points(small_mesh, energy, max_steps=1, full_output=True)
+    assert isinstance(sol, implicit.ImplicitSolution)
+    assert sol.result == optx.RESULTS.nonlinear_max_steps_reached
+    assert "max_steps" in sol.message
+    assert int(sol.n_steps) == 1 and int(sol.n_hvp) > 0
+    ok = dm.optimized_points(small_mesh, energy, full_output=True)
+    assert ok.result == optx.RESULTS.successful and ok.message == ""
+    assert 1 < int(ok.n_steps) < 20
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"rtol": -1.0}, "rtol"),
+        ({"rtol": 0.0, "atol": 0.0}, "atol"),
+        ({"max_steps": 0}, "max_steps"),
+        ({"max_steps": 2.5}, "max_steps"),
+        ({"linear_rtol": 1.0}, "linear_rtol"),
+        ({"linear_rtol": float("nan")}, "linear_rtol"),
+        ({"linear_atol": -1e-3}, "linear_atol"),
+        ({"linear_max_steps": 0}, "linear_max_steps"),
+        ({"linear_max_steps": True}, "linear_max_steps"),
+        ({"forcing": 0.0}, "forcing"),
+        ({"forcing": 1.0}, "forcing"),
+        ({"full_output": 1}, "full_output"),
+    ],
+)
+def test_bad_arguments(small_mesh, kwargs, match):
+    # a ValueError naming the argument (the tests' runtime type checks raise a TypeError
+    # naming it first for the wrong types)
+    with pytest.raises((ValueError, TypeError), match=match):
+        dm.optimized_points(small_mesh, dm.ODTEnergy(), **kwargs)
+
+
+def test_new_parameters_do_not_retrace(small_mesh, monkeypatch):
+    counted = eqx.debug.assert_max_traces(implicit._solve_impl, max_traces=1)
+    monkeypatch.setattr(implicit, "_solve", eqx.filter_jit(counted))
+    for a in (3.0, 3.1, 2.9):
+        dm.optimized_points(small_mesh, dm.ODTEnergy(rho=_bump(a)))
+    assert eqx.debug.get_num_traces(counted) == 1
+
+
+def test_vertex_colouring_separates_neighbours(small_mesh):
+    free = np.flatnonzero(np.asarray(small_mesh.vertex_kind) == K.INTERIOR)
+    colour, n = implicit.vertex_colouring(small_mesh, free)
+    pos = np.full(small_mesh.n_points, -1)
+    pos[free] = np.arange(free.size)
+    tri = np.asarray(small_mesh.triangles)
+    for a, b in [(0, 1), (1, 2), (2, 0)]:
+        i, j = pos[tri[:, a]], pos[tri[:, b]]
+        both = (i >= 0) & (j >= 0)
+        assert np.all(colour[i[both]] != colour[j[both]])
+    assert set(colour.tolist()) == set(range(n)) and n <= 8
+
+
 @pytest.mark.slow
 def test_jacobian_for_the_cvt_density_matches_rerun_differences():
-    """CVT with a Gaussian bump of amplitude a. The step h = 1e-2 is deliberately large:
-    `optimized_points`' forward solve stops ~1e-7 short of the optimum, so smaller steps
-    are dominated by that error (measured: 6e-4 at h = 1e-2, 1.4e-2 at h = 1e-3)."""
+    """CVT with a Gaussian bump of amplitude a, against finite differences of the whole
+    `optimize` loop (L-BFGS)."""
     domain = dm.unit_square()
     mesh0 = dm.initial_mesh(domain, 60, kind="jittered", seed=0)
     a0, h = 3.0, 1e-2
 
     def energy(a):
-        return dm.CVTEnergy(rho=dm.GaussianBumps([[0.4, 0.6]], [0.25], [a]), domain=domain)
+        return dm.CVTEnergy(rho=_bump(a), domain=domain)
 
     final = dm.optimize(mesh0, energy(a0), "lbfgs", domain=domain, **TIGHT).mesh
-    jac = np.asarray(jax.jacrev(lambda a: dm.optimized_points(final, energy(a)))(a0))
+    _, jac = jax.jvp(lambda a: dm.optimized_points(final, energy(a)), (a0,), (1.0,))
     assert np.abs(jac).max() > 1e-3
 
     def rerun(a):

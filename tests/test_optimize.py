@@ -68,6 +68,7 @@ def test_unit_square_converges_valid_and_delaunay(square_mesh, energy, method, r
         assert (np.diff(h["energy"]) <= 1e-13 * h["energy"][0]).all()
 
 
+@pytest.mark.slow  # 54 s on 2 cores; test_methods checks every method's descent and validity in CI
 def test_lbfgs_reaches_lloyd_energy_in_fewer_iterations(square_mesh):
     domain = dm.unit_square()
     lloyd = dm.optimize(square_mesh, "cvt", "cvt-lloyd", max_steps=400, domain=domain, rtol=1e-7)
@@ -282,6 +283,7 @@ def test_bad_arguments(square_mesh, kwargs, match):
         dm.optimize(square_mesh, **kwargs)
 
 
+@pytest.mark.slow  # 34-45 s; tests/test_implicit.py checks the derivative in CI
 def test_implicit_gradient_of_optimized_points_matches_rerun_differences():
     mesh0 = dm.initial_mesh(dm.unit_square(), 60, kind="jittered", seed=0)
 
