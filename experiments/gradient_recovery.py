@@ -102,14 +102,15 @@ def run(p: dict) -> dict:
     per_vertex["loop_end"] = {"error": err, "predicted": pred}
     loop_end = mesh
 
-    # polish: BFGS to rtol 1e-12 at the loop's final connectivity (interior vertices)
+    # polish: Newton-CG (`optimized_points`) to rtol 1e-12 at the loop's final
+    # connectivity (interior vertices)
     t0 = time.perf_counter()
     polished = loop_end.with_points(
         dm.optimized_points(loop_end, energy, rtol=float(p["polish_rtol"]))
     )
     polish_s = time.perf_counter() - t0
     row, err, pred = _measure(polished, f, energy, grad_scale)
-    iterates.append({"iteration": int(state.k), "stage": "polished (BFGS, frozen)", **row})
+    iterates.append({"iteration": int(state.k), "stage": "polished (Newton-CG, frozen)", **row})
     per_vertex["polished"] = {"error": err, "predicted": pred}
 
     # a quality mesh that is not optimal for f: the recovery is not exact there either
