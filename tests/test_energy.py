@@ -252,11 +252,9 @@ def test_odt_energy_in_3d_on_tetrahedra():
 @pytest.mark.parametrize(
     "n, mode, algorithm",
     [
-        (n, "clipped", "polygon")
-        if n in (100, 10_000)
-        else pytest.param(n, "clipped", "polygon", marks=pytest.mark.slow)
-        for n in SIZES
-    ]  # CI: 100 and 1e4 (n = 10 and 1000 compile the polygon gradient for 30 s more each)
+        pytest.param(n, "clipped", "polygon", marks=pytest.mark.slow) for n in SIZES
+    ]  # slow (21-37 s each: the clipped polygon gradient compiles); CI compares the clipped
+    # polygon algorithm with the fan in test_cvt_fan_equals_polygon[clipped-linear-100]
     + [(n, "interior", a) for n in SIZES[1:] for a in ("polygon", "fan")],
 )  # a 10-vertex mesh has no vertex away from the boundary for the interior variant;
 # the clipped fan algorithm uses the formula as its derivative, so it is checked against
@@ -538,9 +536,7 @@ def test_grid_density_is_bilinear_and_differentiable_in_its_values():
     out = np.array([[-5.0, 3.0], [10.0, 10.0]])
     clamped = np.array([[-1.0, 3.0], [3.0, 4.0]])
     np.testing.assert_allclose(np.asarray(rho(out)), bilinear(*clamped.T), rtol=1e-13)
-    weights = jax.grad(lambda v: dm.GridDensity(v, bounds)(jnp.asarray(q[0])))(
-        jnp.asarray(values)
-    )
+    weights = jax.grad(lambda v: dm.GridDensity(v, bounds)(jnp.asarray(q[0])))(jnp.asarray(values))
     w = np.asarray(weights)
     assert np.count_nonzero(w) == 4 and w.min() >= 0 and w.sum() == pytest.approx(1.0)
 
