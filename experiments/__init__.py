@@ -18,6 +18,7 @@ from . import (
     flip_counts,
     gradient_recovery,
     interpolation_rate,
+    learn_density,
     quality,
 )
 from ._common import load, params, save
@@ -34,6 +35,7 @@ EXPERIMENTS = {
         interpolation_rate,
         quality,
         gradient_recovery,
+        learn_density,
     )
 }
 

@@ -299,6 +299,62 @@ def fig_gradient_recovery(smoke, force):
     return fig
 
 
+def fig_learn_density(smoke, force):
+    """$Q(\\mathcal T, f, 1)$ against the triangle count for the uniform, metric, learned
+    and $u = f$ ODT meshes with the lower bound of seed 002 Theorem 4.2; the learned and
+    metric log-densities; the learning curve."""
+    r = get("learn_density", smoke, force)
+    rows = r["rows"]
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 4, figsize=(20, 5))
+    ax = axes[0]
+    labels = {
+        "a_uniform": "(a) uniform ρ",
+        "b_metric": "(b) ρ = (det ∇²f)^{1/2}",
+        "c_learned": "(c) learned ρ",
+        "d_odt_u_f": "(d) ODT with u = f",
+        "e_trace": "(e) ρ = tr ∇²f",
+    }
+    for key, label in labels.items():
+        nt = np.array([row[key]["n_triangles"] for row in rows])
+        q = np.array([row[key]["Q"] for row in rows])
+        ax.loglog(nt, q, "o", ms=5, label=label, alpha=0.8)
+    nt = np.array(sorted({row["a_uniform"]["n_triangles"] for row in rows}))
+    ax.loglog(nt, r["bound_NT_Q"] / nt, "k--", lw=1, label="lower bound (Thm 4.2)")
+    ax.loglog(nt, r["isotropic_estimate_NT_Q"] / nt, "k:", lw=1, label="isotropic estimate")
+    ax.set_xlabel("triangles N_T")
+    ax.set_ylabel("Q(T, f, 1) = ||f − f_I||_L¹")
+    ax.set_title(f"f = {r['function']}")
+    ax.legend(fontsize=8)
+    ax = axes[1]
+    for key, label in labels.items():
+        nt = np.array([row[key]["n_triangles"] for row in rows])
+        ratio = np.array([row[key]["NT_Q"] for row in rows]) / r["bound_NT_Q"]
+        ax.semilogx(nt, ratio, "o", ms=5, label=label, alpha=0.8)
+    ax.axhline(1.0, color="k", ls="--", lw=1)
+    ax.axhline(r["isotropic_estimate_NT_Q"] / r["bound_NT_Q"], color="k", ls=":", lw=1)
+    ax.set_xlabel("triangles N_T")
+    ax.set_ylabel("N_T Q / bound")
+    ax.set_title("distance from the asymptotic lower bound")
+    ax.legend(fontsize=8)
+    learned = np.asarray(r["learned_log_density"])
+    metric = np.asarray(r["metric_log_density"])
+    lo, hi = min(learned.min(), metric.min()), max(learned.max(), metric.max())
+    ax = axes[2]
+    im = ax.imshow(learned, origin="lower", vmin=lo, vmax=hi, cmap="viridis")
+    ax.set_title(f"learned log ρ ({r['n_parameters']} Gaussians)")
+    ax.contour(metric, colors="w", linewidths=0.8, levels=6)
+    fig.colorbar(im, ax=ax, fraction=0.046)
+    ax = axes[3]
+    hist = r["learning"]["history"]
+    ax.plot([h["step"] for h in hist], [h["Q"] for h in hist], "o-", ms=3)
+    ax.set_xlabel("outer step (Adam)")
+    ax.set_ylabel(f"Q at N = {r['learning']['n_learn']}")
+    ax.set_title("learning curve (white contours on the left: log ρ_b)")
+    fig.tight_layout()
+    return fig
+
+
 NEEDS = {
     "meshes": ["quality"],
     "voronoi_density": ["density_u"],
@@ -311,6 +367,7 @@ NEEDS = {
     "flip_counts": ["flip_counts"],
     "optimality": ["delaunay_optimality"],
     "gradient_recovery": ["gradient_recovery"],
+    "learn_density": ["learn_density"],
 }
 
 
@@ -356,6 +413,7 @@ FIGURES = {
         fig_flip_counts,
         fig_optimality,
         fig_gradient_recovery,
+        fig_learn_density,
     )
 }
 

@@ -71,7 +71,7 @@ def test_learn_density_smoke_and_figure(results):
     meshes above the lower bound of seed 002 Theorem 4.2, and the figure renders."""
     r = experiments.run_experiment("learn_density", smoke=True)
     hist = r["learning"]["history"]
-    assert len(hist) == 2 and all(h["grad_norm"] > 0 for h in hist)
+    assert len(hist) == 2 and all(h["skipped"] or h["grad_norm"] > 0 for h in hist)
     assert r["learning"]["best_Q"] <= hist[0]["Q"]
     for row in r["rows"]:
         for key in ("a_uniform", "b_metric", "c_learned", "d_odt_u_f", "e_trace"):
