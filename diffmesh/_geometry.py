@@ -102,6 +102,12 @@ def signed_areas(points, triangles) -> Float[Array, " n_triangles"]:
     return 0.5 * det
 
 
+def is_padding(triangles):
+    """Which rows of a `(n_triangles, 3)` array (NumPy or JAX) are padding triangles
+    `(v, v, v)` (`pad_mesh`)."""
+    return (triangles[:, 0] == triangles[:, 1]) & (triangles[:, 1] == triangles[:, 2])
+
+
 def circumcenters(points, triangles) -> Float[Array, "n_triangles 2"]:
     """Circumcenter of every triangle, computed relative to its first vertex.
 
@@ -116,8 +122,7 @@ def circumcenters(points, triangles) -> Float[Array, "n_triangles 2"]:
     l1 = jnp.sum(e1 * e1, axis=-1)
     l2 = jnp.sum(e2 * e2, axis=-1)
     cross = cross2(e1, e2)
-    t = jnp.asarray(triangles)
-    cross = jnp.where((t[:, 0] == t[:, 1]) & (t[:, 1] == t[:, 2]), 1.0, cross)
+    cross = jnp.where(is_padding(jnp.asarray(triangles)), 1.0, cross)
     ux = (e2[:, 1] * l1 - e1[:, 1] * l2) / (2.0 * cross)
     uy = (e1[:, 0] * l2 - e2[:, 0] * l1) / (2.0 * cross)
     return p0 + jnp.stack([ux, uy], axis=-1)

@@ -32,7 +32,8 @@ import numpy as np
 import numpy.typing as npt
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from ._geometry import cross2
+# is_padding is defined beside the geometry (circumcenters needs it); callers import it here
+from ._geometry import cross2, is_padding
 from ._validate import as_points
 
 
@@ -230,12 +231,6 @@ def host_array(x) -> np.ndarray:
 
         return np.asarray(multihost_utils.process_allgather(x, tiled=True))
     return np.asarray(x)
-
-
-def is_padding(triangles):
-    """Which rows of a `(n_triangles, 3)` array (NumPy or JAX) are padding triangles
-    `(v, v, v)` (`pad_mesh`)."""
-    return (triangles[:, 0] == triangles[:, 1]) & (triangles[:, 1] == triangles[:, 2])
 
 
 def pad_mesh(mesh: Mesh, multiple: int) -> Mesh:
