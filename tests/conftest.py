@@ -5,10 +5,42 @@ annotations of every public function at call time with beartype (with PEP 484's 
 tower, so an `int` is accepted where a `float` is annotated).
 """
 
+import os
+from pathlib import Path
+
 import jax
 from beartype import BeartypeConf, beartype
 from jaxtyping import install_import_hook
 
+
+def _test_cache_dir(environ) -> str | None:
+    """The suite's persistent compilation cache: `DIFFMESH_TEST_JAX_CACHE` names the
+    folder, `off` turns it off; by default a folder per JAX version under the user cache.
+
+    Compilation is most of the suite's time (tests/test_methods.py: 157 s with an empty
+    cache, 25 s with a warm one), and JAX keys every entry by the program, the compile
+    options and the JAX/XLA versions, so a warm entry is the same executable a cold run
+    would build: the tests check the same code either way.
+    """
+    value = environ.get("DIFFMESH_TEST_JAX_CACHE", "")
+    if value.lower() in ("off", "0", "false", "no"):
+        return None
+    if value:
+        return value
+    base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "diffmesh", f"jax-tests-{jax.__version__}")
+
+
+_CACHE = _test_cache_dir(os.environ)
+if _CACHE is not None:
+    Path(_CACHE).mkdir(parents=True, exist_ok=True)
+    # every compilation, even a short one: the suite compiles thousands of small programs
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE  # the tests' subprocesses too
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    jax.config.update("jax_compilation_cache_dir", _CACHE)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    jax.config.update("jax_compilation_cache_max_size", 2 * 1024**3)  # LRU eviction
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
@@ -21,7 +53,6 @@ with install_import_hook("diffmesh", "conftest.typechecker"):
 
 
 import gc  # noqa: E402
-import os  # noqa: E402
 
 import pytest  # noqa: E402
 

@@ -53,7 +53,11 @@ def saved_k(path, mesh, *args, **kwargs):
     return int(carry.k)
 
 
-@pytest.mark.parametrize("energy, method", [("odt", "odt-fixed-point"), ("cvt", "lbfgs")])
+# the CVT L-BFGS resume (24 s) is slow; CI resumes the fixed point (the same carry code)
+@pytest.mark.parametrize(
+    "energy, method",
+    [("odt", "odt-fixed-point"), pytest.param("cvt", "lbfgs", marks=pytest.mark.slow)],
+)
 def test_resumed_run_equals_the_uninterrupted_one(mesh, tmp_path, energy, method):
     ref = dm.optimize(mesh, energy, method, max_steps=STEPS)
     assert ref.n_steps == STEPS  # the stops below come before the end

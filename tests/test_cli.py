@@ -33,11 +33,45 @@ def test_configs_exist():
     assert len(CONFIGS) >= 6
 
 
-# cvt_hole is slow (89 s: its 8-part clip compiles); the L-shape config runs the same
-# polygon clip in CI, and tests/test_polygon_clip.py checks the hole's flags
+# Slow runs: cvt_hole (89 s: its 8-part clip compiles; tests/test_polygon_clip.py checks
+# the hole's flags), cvt_density, cvt_lbfgs_square and odt_anisotropic (15-34 s each: the
+# density, L-BFGS and metric paths run in CI through tests/test_optimize.py and
+# tests/test_methods.py). Every config, these included, is loaded, validated and turned
+# into its domain, density, convex function and options in CI by the test below.
+SLOW_CONFIGS = {"cvt_hole", "cvt_density", "cvt_lbfgs_square", "odt_anisotropic"}
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.stem)
+def test_every_config_loads_validates_and_builds(path):
+    from diffmesh._config import (
+        build_convex,
+        build_density,
+        build_domain,
+        load_config,
+        solver_options,
+    )
+
+    cfg = load_config(path, SMALL)
+    domain = build_domain(cfg)
+    mesh = dm.initial_mesh(domain, int(cfg.mesh.n), kind=cfg.mesh.kind, seed=int(cfg.mesh.seed))
+    dm.check_mesh(mesh)
+    u = build_convex(cfg) if cfg.solver.energy == "odt" else None
+    # the optimizer is built (every option checked against the energy), not compiled
+    opt = dm.make_optimizer(
+        mesh,
+        cfg.solver.energy,
+        cfg.solver.method,
+        rho=build_density(cfg),
+        u=u,
+        domain=domain,
+        options=solver_options(cfg),
+    )
+    assert isinstance(opt, dm.Optimizer)
+
+
 @pytest.mark.parametrize(
     "path",
-    [pytest.param(p, marks=pytest.mark.slow) if p.stem == "cvt_hole" else p for p in CONFIGS],
+    [pytest.param(p, marks=pytest.mark.slow) if p.stem in SLOW_CONFIGS else p for p in CONFIGS],
     ids=lambda p: p.stem,
 )
 def test_every_config_runs_small(path, tmp_path, capsys):

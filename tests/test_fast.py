@@ -137,7 +137,8 @@ def test_evaluate_fast_equals_reference(mesh, energy):
         ("odt", "odt-fixed-point"),
         # compiles two Lloyd loops (~25 s); the CVT evaluation is compared above in CI
         pytest.param("cvt", "cvt-lloyd", marks=pytest.mark.slow),
-        ("odt", "lbfgs"),
+        # 30 s (CI time): the fixed point above runs the same fused ODT kernel in CI
+        pytest.param("odt", "lbfgs", marks=pytest.mark.slow),
     ],
 )
 def test_runs_fast_equal_reference(energy, method):

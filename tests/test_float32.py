@@ -81,6 +81,8 @@ def test_float32_run_matches_the_float64_run(name, method):
     assert abs(b.history["min_angle_deg"][-1] - a.history["min_angle_deg"][-1]) < 0.5
 
 
+# 33 s (CI time): float32 CVT runs in CI in test_float32_run_stays_float32_valid_and_descends
+@pytest.mark.slow
 def test_float32_reference_path_and_interior_cvt():
     # the autodiff path (fast=False) and the interior-cells CVT (no domain) in float32
     start = _start(seed=5)

@@ -88,9 +88,8 @@ def test_lbfgs_reaches_lloyd_energy_in_fewer_iterations(square_mesh):
         ("odt", dm.l_shape),
         ("odt", dm.square_with_hole),
         ("cvt", dm.l_shape),
-        # 96 s (its 8-part clip compiles); CI runs the hole's CVT config through the CLI
-        # (test_cli.py::test_every_config_runs_small[cvt_hole]) and checks its cut cells
-        # against shapely (test_polygon_clip.py)
+        # 96 s (its 8-part clip compiles); CI checks the hole's cut cells against shapely
+        # (test_polygon_clip.py) and runs the same clip machinery on the L-shape here
         pytest.param("cvt", dm.square_with_hole, marks=pytest.mark.slow),
     ],
     ids=["odt-L", "odt-hole", "cvt-L", "cvt-hole"],
@@ -329,6 +328,9 @@ def test_implicit_gradient_of_optimized_points_matches_rerun_differences():
     assert d_implicit == pytest.approx((solve(a0 + h) - solve(a0 - h)) / (2 * h), rel=3e-2)
 
 
+# 27 s (CI time): a cross-check against an outside implementation; our L-BFGS is checked
+# in CI by test_methods.py and test_unit_square_converges_valid_and_delaunay
+@pytest.mark.slow
 def test_jaxopt_lbfgs_cross_check():
     mesh = dm.initial_mesh(dm.unit_square(), 80, kind="jittered", seed=4)
     rho = dm.GaussianBumps([[0.4, 0.6]], [0.25], [3.0])

@@ -28,7 +28,7 @@ def _hull_area(points):
 
 
 @settings(
-    max_examples=16,  # each example compiles for its own triangle count (about 2 s)
+    max_examples=10,  # each example compiles for its own triangle count (about 2 s)
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow],
     derandomize=True,

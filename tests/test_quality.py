@@ -19,6 +19,9 @@ def _ntq(mesh):
     return mesh.n_triangles * float(dm.ODTEnergy()(mesh.points, mesh))
 
 
+# 56 s (CI time): the warm start's plumbing and its default rule run in CI
+# (tests/test_robust.py::test_default_warm_start_only_for_isotropic_odt)
+@pytest.mark.slow
 def test_lloyd_warm_start_beats_the_plain_odt_fixed_point():
     sq = dm.unit_square()
     start = dm.initial_mesh(sq, 1200, seed=23)

@@ -1,0 +1,118 @@
+"""Benchmark: the wall time of the README's test command (`python -m pytest`), with an
+empty persistent compilation cache and then with the cache that run filled.
+
+The suite keeps JAX's persistent compilation cache (tests/conftest.py,
+`DIFFMESH_TEST_JAX_CACHE`). A clean machine starts empty (the cold figure, what a fresh CI
+clone pays); a developer's second run, or a CI machine that keeps `~/.cache`, starts warm.
+Both runs use a fresh folder given through `DIFFMESH_TEST_JAX_CACHE`, so the user's own
+cache is neither used nor touched. Every run is one `pytest` process with its xdist
+workers (`-n auto`, as in pyproject.toml); the pass/fail counts are recorded, and a run
+with failures is reported as such, not dropped.
+
+Run:  python benchmarks/bench_test_suite.py --readme      # cold + warm, ~30 min here
+      python benchmarks/bench_test_suite.py --table       # re-render the README table
+Writes benchmarks/results/test_suite.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results" / "test_suite.json"
+SUMMARY = re.compile(r"=+ (.*) in ([0-9.]+)s")
+
+
+def run_suite(cache: str, extra: list[str]) -> dict:
+    env = dict(os.environ, DIFFMESH_TEST_JAX_CACHE=cache)
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *extra],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    wall = time.perf_counter() - t0
+    lines = [ln for ln in proc.stdout.splitlines() if SUMMARY.match(ln)]
+    summary = SUMMARY.match(lines[-1]).group(1) if lines else "no summary line"
+    counts = {k: int(v) for v, k in re.findall(r"(\d+) (passed|failed|error|deselected)", summary)}
+    return {
+        "wall_s": round(wall, 1),
+        "exit_code": proc.returncode,
+        "summary": summary,
+        **counts,
+        "cache_entries": sum(1 for _ in Path(cache).iterdir()) if Path(cache).is_dir() else 0,
+    }
+
+
+def table(doc: dict) -> str:
+    rows = [
+        "| cache | wall (s) | passed | failed | exit code | cache entries after |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in doc["runs"]:
+        rows.append(
+            f"| {r['cache']} | {r['wall_s']:.0f} | {r.get('passed', 0)} | {r.get('failed', 0)} "
+            f"| {r['exit_code']} | {r['cache_entries']} |"
+        )
+    head = (
+        f"`python -m pytest` at commit {doc['commit']}, {doc['date']}, on {doc['machine']} "
+        f"({doc['cpus']} CPUs, xdist `-n auto`); one run each (a full run takes minutes)."
+    )
+    return head + "\n\n" + "\n".join(rows)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--readme", action="store_true", help="also update benchmarks/README.md")
+    ap.add_argument("--table", action="store_true", help="only re-render the README table")
+    ap.add_argument("pytest_args", nargs="*", help="extra pytest arguments (after --)")
+    args = ap.parse_args()
+    if args.table:
+        from _readme import replace_section
+
+        replace_section("test-suite", table(json.loads(RESULTS.read_text())))
+        return
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
+    ).stdout.strip()
+    runs = []
+    with tempfile.TemporaryDirectory(prefix="diffmesh-test-cache-") as cache:
+        for label in ("empty", "warm (filled by the run above)"):
+            r = run_suite(cache, args.pytest_args)
+            runs.append({"cache": label, **r})
+            print(json.dumps(runs[-1]), flush=True)
+    doc = {
+        "commit": commit,
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "pytest_args": args.pytest_args,
+        "runs": runs,
+    }
+    from diffmesh.io import write_text_atomic
+
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(RESULTS, json.dumps(doc, indent=2) + "\n")
+    print(table(doc))
+    if args.readme:
+        sys.path.insert(0, str(Path(__file__).parent))
+        from _readme import replace_section
+
+        replace_section("test-suite", table(doc))
+
+
+if __name__ == "__main__":
+    main()
