@@ -30,7 +30,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "test_suite.json"
-SUMMARY = re.compile(r"=+ (.*) in ([0-9.]+)s")
+SUMMARY = re.compile(r"^(?:=+ )?(.*\d+ (?:passed|failed|error).*) in ([0-9.]+)s")
 
 
 def run_suite(cache: str, extra: list[str]) -> dict:
@@ -52,19 +52,20 @@ def run_suite(cache: str, extra: list[str]) -> dict:
         "exit_code": proc.returncode,
         "summary": summary,
         **counts,
-        "cache_entries": sum(1 for _ in Path(cache).iterdir()) if Path(cache).is_dir() else 0,
+        "failures": [ln for ln in proc.stdout.splitlines() if ln.startswith(("FAILED", "ERROR"))],
+        "cache_files": sum(1 for _ in Path(cache).iterdir()) if Path(cache).is_dir() else 0,
     }
 
 
 def table(doc: dict) -> str:
     rows = [
-        "| cache | wall (s) | passed | failed | exit code | cache entries after |",
+        "| cache | wall (s) | passed | failed | exit code | cache files after |",
         "|---|---|---|---|---|---|",
     ]
     for r in doc["runs"]:
         rows.append(
             f"| {r['cache']} | {r['wall_s']:.0f} | {r.get('passed', 0)} | {r.get('failed', 0)} "
-            f"| {r['exit_code']} | {r['cache_entries']} |"
+            f"| {r['exit_code']} | {r['cache_files']} |"
         )
     head = (
         f"`python -m pytest` at commit {doc['commit']}, {doc['date']}, on {doc['machine']} "

@@ -32,15 +32,29 @@ def _test_cache_dir(environ) -> str | None:
 
 
 _CACHE = _test_cache_dir(os.environ)
+_CACHE_LIMIT_BYTES = 2 * 1024**3
+
+
+def _cache_size(folder: Path) -> int:
+    return sum(f.stat().st_size for f in folder.iterdir() if f.is_file())
+
+
 if _CACHE is not None:
-    Path(_CACHE).mkdir(parents=True, exist_ok=True)
+    folder = Path(_CACHE)
+    # JAX's own LRU bound (`jax_compilation_cache_max_size`) races between the xdist
+    # workers (an entry's access-time file vanishes under the other worker); instead the
+    # controller process empties an oversized folder before any worker starts
+    if "PYTEST_XDIST_WORKER" not in os.environ and folder.is_dir():
+        if _cache_size(folder) > _CACHE_LIMIT_BYTES:
+            for f in folder.iterdir():
+                f.unlink(missing_ok=True)
+    folder.mkdir(parents=True, exist_ok=True)
     # every compilation, even a short one: the suite compiles thousands of small programs
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE  # the tests' subprocesses too
     os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     jax.config.update("jax_compilation_cache_dir", _CACHE)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    jax.config.update("jax_compilation_cache_max_size", 2 * 1024**3)  # LRU eviction
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
