@@ -210,6 +210,15 @@ def main():
         row = run_child(n, args)
         print(json.dumps(row), flush=True)
         rows.append(row)
+        if not args.smoke:  # after every size: a long run keeps the sizes it finished
+            _write(path, rows, args)
+    doc = _doc(rows, args)
+    print(table(doc))
+    if args.readme and not args.smoke:
+        write_readme(doc)
+
+
+def _doc(rows, args) -> dict:
     import jax
 
     affinity = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
@@ -226,16 +235,15 @@ def main():
         "grid": args.grid,
         "command": "python benchmarks/bench_implicit.py " + " ".join(sys.argv[1:]),
     }
-    doc = {"meta": meta, "rows": rows}
-    if args.smoke:
-        print(table(doc))
-        return
+    return {"meta": meta, "rows": rows}
+
+
+def _write(path, rows, args) -> dict:
     from diffmesh.io import write_text_atomic
 
+    doc = _doc(rows, args)
     write_text_atomic(path, json.dumps(doc, indent=2) + "\n")
-    print(table(doc))
-    if args.readme:
-        write_readme(doc)
+    return doc
 
 
 def _fd(r, name):

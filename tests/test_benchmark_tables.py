@@ -56,6 +56,7 @@ RENDERED = {
     ),
     "locate": lambda: _module("bench_locate").table(_load("locate.json")),
     "implicit": lambda: _module("bench_implicit").table(_load("implicit.json")),
+    "test-suite": lambda: _module("bench_test_suite").table(_load("test_suite.json")),
 }
 NOT_BACKED = "Not backed by a results file"
 

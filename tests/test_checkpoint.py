@@ -66,13 +66,19 @@ def test_resumed_run_equals_the_uninterrupted_one(mesh, tmp_path, energy, method
     assert first.n_steps == 2 * EVERY
     assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.npz"]  # no temporary file
     assert saved_k(tmp_path / "checkpoint.npz", mesh, energy, method) == 2 * EVERY
+    # the wall time a checkpoint records is the run's up to the save (not the save itself,
+    # nor what came after), and a resumed run adds its own time to it
+    w1 = _checkpoint.load(tmp_path / "checkpoint.npz").wall_time_s
+    assert 0 < w1 <= first.wall_time_s
     # resumed, stopped again one chunk later, resumed again from the folder as a path
     second = dm.optimize(mesh, energy, method, stop=stop_after(1), resume=True, **run)
     assert second.n_steps == 3 * EVERY
     assert second.history["energy"].shape == (3 * EVERY + 1,)
+    w2 = _checkpoint.load(tmp_path / "checkpoint.npz").wall_time_s
+    assert w1 < w2 <= second.wall_time_s
     last = dm.optimize(mesh, energy, method, max_steps=STEPS, resume=tmp_path, chunk=7)
     assert_same_run(last, ref)
-    assert last.wall_time_s > second.wall_time_s > first.wall_time_s
+    assert last.wall_time_s > w2
 
 
 def test_resume_after_a_warm_start_reads_it_from_the_checkpoint(mesh, tmp_path):
