@@ -40,15 +40,16 @@ def _cache_size(folder: Path) -> int:
 
 
 if _CACHE is not None:
-    folder = Path(_CACHE)
+    _folder = Path(_CACHE)
     # JAX's own LRU bound (`jax_compilation_cache_max_size`) races between the xdist
     # workers (an entry's access-time file vanishes under the other worker); instead the
     # controller process empties an oversized folder before any worker starts
-    if "PYTEST_XDIST_WORKER" not in os.environ and folder.is_dir():
-        if _cache_size(folder) > _CACHE_LIMIT_BYTES:
-            for f in folder.iterdir():
-                f.unlink(missing_ok=True)
-    folder.mkdir(parents=True, exist_ok=True)
+    if "PYTEST_XDIST_WORKER" not in os.environ and _folder.is_dir():
+        if _cache_size(_folder) > _CACHE_LIMIT_BYTES:
+            for f in _folder.iterdir():
+                if f.is_file():
+                    f.unlink(missing_ok=True)
+    _folder.mkdir(parents=True, exist_ok=True)
     # every compilation, even a short one: the suite compiles thousands of small programs
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE  # the tests' subprocesses too
     os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
