@@ -109,8 +109,7 @@ def main() -> None:
     write_text_atomic(RESULTS, json.dumps(doc, indent=2) + "\n")
     print(table(doc))
     if args.readme:
-        sys.path.insert(0, str(Path(__file__).parent))
-        from _readme import replace_section
+        from _readme import replace_section  # benchmarks/ is the script's folder on sys.path
 
         replace_section("test-suite", table(doc))
 

@@ -162,6 +162,23 @@ def _drive_with_progress(opt, mesh, chunk, progress, stop, saving):
     return sol, interrupted
 
 
+def build_start(cfg: DictConfig):
+    """The config's start mesh, and the arguments `optimize` and `make_optimizer` take
+    beside it (`rho`, `u` for ODT, `domain`, `options`).
+
+    **Returns:** `(mesh, kwargs)`.
+    """
+    domain = build_domain(cfg)
+    mesh = initial_mesh(domain, int(cfg.mesh.n), kind=cfg.mesh.kind, seed=int(cfg.mesh.seed))
+    kwargs = dict(
+        rho=build_density(cfg),
+        u=build_convex(cfg) if cfg.solver.energy == "odt" else None,
+        domain=domain,
+        options=solver_options(cfg),
+    )
+    return mesh, kwargs
+
+
 def run_experiment(
     cfg: DictConfig,
     output_dir: str | os.PathLike | None = None,
@@ -203,21 +220,17 @@ def run_experiment(
         )
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-    domain = build_domain(cfg)
-    mesh = initial_mesh(domain, int(cfg.mesh.n), kind=cfg.mesh.kind, seed=int(cfg.mesh.seed))
+    mesh, kwargs = build_start(cfg)
     write_mesh(out / "initial.vtu", mesh)
     s = cfg.solver
     sol, interrupted = optimize(
         mesh,
         s.energy,
         s.method,
-        rho=build_density(cfg),
-        u=build_convex(cfg) if s.energy == "odt" else None,
-        domain=domain,
+        **kwargs,
         chunk=int(s.chunk),
         progress=progress,
         stop=stop,
-        options=solver_options(cfg),
         checkpoint_every=every,
         checkpoint_dir=out if every is not None else None,
         resume=out / CHECKPOINT_NAME if resume else False,

@@ -43,29 +43,14 @@ SLOW_CONFIGS = {"cvt_hole", "cvt_density", "cvt_lbfgs_square", "odt_anisotropic"
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.stem)
 def test_every_config_loads_validates_and_builds(path):
-    from diffmesh._config import (
-        build_convex,
-        build_density,
-        build_domain,
-        load_config,
-        solver_options,
-    )
+    from diffmesh._config import load_config
+    from diffmesh._run import build_start
 
     cfg = load_config(path, SMALL)
-    domain = build_domain(cfg)
-    mesh = dm.initial_mesh(domain, int(cfg.mesh.n), kind=cfg.mesh.kind, seed=int(cfg.mesh.seed))
+    mesh, kwargs = build_start(cfg)  # what `diffmesh run` optimises, and with what
     dm.check_mesh(mesh)
-    u = build_convex(cfg) if cfg.solver.energy == "odt" else None
     # the optimizer is built (every option checked against the energy), not compiled
-    opt = dm.make_optimizer(
-        mesh,
-        cfg.solver.energy,
-        cfg.solver.method,
-        rho=build_density(cfg),
-        u=u,
-        domain=domain,
-        options=solver_options(cfg),
-    )
+    opt = dm.make_optimizer(mesh, cfg.solver.energy, cfg.solver.method, **kwargs)
     assert isinstance(opt, dm.Optimizer)
 
 
