@@ -113,14 +113,34 @@ class Probes(eqx.Module):
     """What the preconditioner's probes need, built once on the host (`probes`): the
     vertex colouring and, for the coarse level, the aggregates (cells of a uniform grid),
     a colouring of the aggregates at distance 2 and `owner[b, c]`, the aggregate of
-    colour `c` next to or equal to aggregate `b` (-1: none)."""
+    colour `c` next to or equal to aggregate `b` (-1: none).
+
+    The counts are arrays and the aggregate tables are padded (`_padded_shape`; padding
+    rows have no member, padding columns hold -1): they change with the connectivity and
+    the positions, and as static fields every new mesh of the same size recompiled the
+    solve (a loop that re-optimises and differentiates, as
+    `experiments/learn_density.py`, compiled at every step)."""
 
     colour: Int[Array, " n"]
-    n_colours: int = eqx.field(static=True)
+    n_colours: Int[Array, ""]
     aggregate: Int[Array, " n"] | None
-    n_aggregates: int = eqx.field(static=True)
     owner: Int[Array, "k c"] | None
+    n_aggregate_colours: Int[Array, ""] | None
     aggregate_colour: Int[Array, " k"] | None
+
+
+def _round_up(x: int, multiple: int) -> int:
+    return -(-x // multiple) * multiple
+
+
+def _padded_shape(k: int, k_target: int, n_colours: int) -> tuple[int, int]:
+    """Static `(rows, columns)` of the aggregate tables: rows for the most cells a grid of
+    `k_target` square cells over a square box can have, $(\\sqrt{k_t} + 1)^2$, and columns
+    for 32 colours (7-9 measured on uniform meshes), each rounded up to a multiple of 64
+    and 32: a function of the mesh size alone unless a long box or a graded mesh needs
+    more (then the next multiple, a new compilation)."""
+    bound = k_target + 2 * int(np.ceil(np.sqrt(k_target))) + 1
+    return _round_up(max(k, bound), 64), _round_up(max(n_colours, 32), 32)
 
 
 AGGREGATE_SIZE = 64  # free vertices per coarse aggregate (about)
@@ -137,7 +157,7 @@ def probes(mesh: Mesh, free: np.ndarray, aggregate_size: int | None = None) -> P
     n = int(free.size)
     k_target = min(n // size, MAX_AGGREGATES)
     if k_target < 4:
-        return Probes(jnp.asarray(colour), n_colours, None, 0, None, None)
+        return Probes(jnp.asarray(colour), jnp.int32(n_colours), None, None, None, None)
     p = np.asarray(mesh.points)[free]
     lo, hi = p.min(axis=0), p.max(axis=0)
     cell = float(np.sqrt(np.prod(np.maximum(hi - lo, 1e-300)) / k_target))
@@ -163,21 +183,25 @@ def probes(mesh: Mesh, free: np.ndarray, aggregate_size: int | None = None) -> P
             c += 1
         acol[a] = c
     n_acol = max(acol) + 1
-    owner = np.full((k, n_acol), -1, np.int32)
+    rows, cols = _padded_shape(k, k_target, n_acol)
+    owner = np.full((rows, cols), -1, np.int32)
     for b in range(k):
         for a in near[b] | {b}:
             owner[b, acol[a]] = a
+    # a padded aggregate has no member and colour -1: no probe touches it
+    acol_padded = np.full(rows, -1, np.int32)
+    acol_padded[:k] = acol
     return Probes(
         jnp.asarray(colour),
-        n_colours,
+        jnp.int32(n_colours),
         jnp.asarray(agg, jnp.int32),
-        k,
         jnp.asarray(owner),
-        jnp.asarray(np.asarray(acol, np.int32)),
+        jnp.int32(n_acol),
+        jnp.asarray(acol_padded),
     )
 
 
-def block_jacobi(mv: Callable, colour, n_colours: int, like) -> Array:
+def block_jacobi(mv: Callable, colour, n_colours, like) -> Array:
     """The inverse $2\\times 2$ diagonal blocks of the symmetric operator `mv` on arrays
     shaped `like` `(n, 2)`, from $2C$ products with colour probes (module docstring).
 
@@ -206,8 +230,7 @@ def coarse_matrix(mv: Callable, pr: Probes, like) -> Array:
     """$R A R^T$ `(2K, 2K)` for $R$ the sums over the aggregates, from $2C$ products
     with the aggregate-colour probes (each aggregate of the probe's colour is the only
     one of that colour next to the aggregates it touches)."""
-    k = pr.n_aggregates
-    n_acol = pr.owner.shape[1]
+    k = pr.owner.shape[0]
     member = pr.aggregate_colour[pr.aggregate]
     rows = jnp.arange(k)
 
@@ -219,9 +242,14 @@ def coarse_matrix(mv: Callable, pr: Probes, like) -> Array:
         ok = a >= 0
         return acc.at[rows, :, jnp.where(ok, a, 0), d].add(jnp.where(ok[:, None], out, 0.0))
 
-    a = jax.lax.fori_loop(0, 2 * n_acol, column, jnp.zeros((k, 2, k, 2), like.dtype))
+    a = jax.lax.fori_loop(
+        0, 2 * pr.n_aggregate_colours, column, jnp.zeros((k, 2, k, 2), like.dtype)
+    )
     a = a.reshape(2 * k, 2 * k)
-    return 0.5 * (a + a.T)
+    # the padding aggregates (no member) get an identity block: their residual is zero,
+    # so the correction there is zero, and the matrix stays positive definite
+    empty = jax.ops.segment_sum(jnp.ones_like(pr.aggregate), pr.aggregate, k) == 0
+    return 0.5 * (a + a.T) + jnp.diag(jnp.repeat(empty, 2).astype(like.dtype))
 
 
 class Preconditioner(eqx.Module):
@@ -254,8 +282,8 @@ def preconditioner(mv: Callable, pr: Probes, like) -> Preconditioner:
     return Preconditioner(inv, pr.aggregate, chol)
 
 
-def _n_probes(pr: Probes) -> int:
-    return 2 * pr.n_colours + (0 if pr.owner is None else 2 * pr.owner.shape[1])
+def _n_probes(pr: Probes):
+    return 2 * pr.n_colours + (0 if pr.owner is None else 2 * pr.n_aggregate_colours)
 
 
 def _pcg(mv, b, precond, *, rtol, atol, max_steps):

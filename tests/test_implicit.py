@@ -242,6 +242,39 @@ def test_new_parameters_do_not_retrace(small_mesh, monkeypatch):
     assert eqx.debug.get_num_traces(counted) == 1
 
 
+def test_new_meshes_of_one_size_do_not_retrace(monkeypatch):
+    """A loop that re-optimises and differentiates sees a new connectivity each time: its
+    colourings and aggregates differ (checked), and neither the solve nor its derivative
+    recompiles. With aggregates of 8 vertices the coarse level (padded) is in use, and
+    the derivative still matches re-solves."""
+    monkeypatch.setattr(implicit, "AGGREGATE_SIZE", 8)
+    counted = eqx.debug.assert_max_traces(implicit._solve_impl, max_traces=1)
+    monkeypatch.setattr(implicit, "_solve", eqx.filter_jit(counted))
+    a0, h = 3.0, 1e-4
+
+    def energy(a):
+        return dm.ODTEnergy(rho=_bump(a))
+
+    # two jittered starts from which Newton converges (from seed 3 it does not)
+    meshes = [dm.initial_mesh(dm.unit_square(), 100, kind="jittered", seed=s) for s in (1, 2)]
+    assert len({(m.n_points, m.n_triangles) for m in meshes}) == 1
+    found = set()
+    for mesh in meshes:
+        free = np.flatnonzero(np.asarray(mesh.vertex_kind) == K.INTERIOR)
+        pr = implicit.probes(mesh, free)
+        assert pr.owner is not None  # the coarse level
+        k = int(np.asarray(pr.aggregate).max()) + 1
+        found.add((int(pr.n_colours), int(pr.n_aggregate_colours), k))
+        final = mesh.with_points(dm.optimized_points(mesh, energy(a0), **RESOLVE))
+        # the options of the re-solves: other options are another (static) program
+        _, jac = jax.jvp(
+            lambda a, m=final: dm.optimized_points(m, energy(a), **RESOLVE), (a0,), (1.0,)
+        )
+        _compare(jac, _resolve_fd(final, energy, a0, h), rel=1e-4)
+    assert len(found) > 1, found  # the static fields of before would have retraced
+    assert eqx.debug.get_num_traces(counted) == 1
+
+
 def test_vertex_colouring_separates_neighbours(small_mesh):
     free = np.flatnonzero(np.asarray(small_mesh.vertex_kind) == K.INTERIOR)
     colour, n = implicit.vertex_colouring(small_mesh, free)
