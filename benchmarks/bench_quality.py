@@ -113,10 +113,13 @@ def _first(first, warm):
 
 
 def table(doc):
-    meta = doc["meta"]
+    metas = doc["meta"] if isinstance(doc["meta"], list) else [doc["meta"]]
     lines = [
         f"Measured {meta['date']}, {meta['cpus']} CPUs ({meta['machine']}), "
-        f"Python {meta['python']}; `{meta['command']}`.",
+        f"Python {meta['python']}; `{meta['command']}`."
+        for meta in metas
+    ]
+    lines += [
         "",
         "| variant | N | seed | N_T·Q_ODT | N·E_CVT | min / max angle | triangles < 20° | "
         "iterations (+ warm start) | first at quality | wall s (the first seed of a size "
@@ -149,6 +152,12 @@ def main():
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS))
     ap.add_argument("--table", action="store_true", help="only rewrite the README table")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    ap.add_argument(
+        "--append",
+        action="store_true",
+        help="add the rows to the results file (a row of the same variant, N and seed is "
+        "replaced) and its command to the file's list",
+    )
     args = ap.parse_args()
     out = os.path.join(args.out, "quality.json")
     if args.table:
@@ -199,6 +208,13 @@ def main():
     from diffmesh.io import write_text_atomic
 
     doc = dict(meta=meta, rows=rows)
+    if args.append and os.path.exists(out):
+        with open(out) as fh:
+            old = json.load(fh)
+        new = {(r["variant"], r["n"], r["seed"]) for r in rows}
+        kept = [r for r in old["rows"] if (r["variant"], r["n"], r["seed"]) not in new]
+        metas = old["meta"] if isinstance(old["meta"], list) else [old["meta"]]
+        doc = dict(meta=[*metas, meta], rows=kept + rows)
     write_text_atomic(out, json.dumps(doc, indent=1))
     write_readme(doc)
 

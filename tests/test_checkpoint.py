@@ -93,6 +93,7 @@ def test_resume_after_a_warm_start_reads_it_from_the_checkpoint(mesh, tmp_path):
     names = [s["stage"] for s in ref.stages]
     assert [s["stage"] for s in resumed.stages] == names
     assert names == ["lbfgs (cvt) warm start", "odt-fixed-point"]
+    assert ref.stages[0]["n_steps"] <= STEPS and ref.n_steps <= STEPS
     assert resumed.stages[0] == first.stages[0]  # not run again: its record, times included
     for steps in (0, STEPS // 2):  # another warm start, or none
         with pytest.raises(ValueError, match="`resume`.*what differs: the warm start"):

@@ -195,7 +195,6 @@ def test_default_warm_start_only_for_isotropic_odt():
     assert warm("cvt") == 0 and warm(dm.CVTEnergy()) == 0
     assert warm("odt", u=dm.QuadraticForm([[4.0, 0.0], [0.0, 1.0]])) == 0
     assert warm("odt", flip="never") == 0 and warm("odt", warm_start=7, n=10) == 7
-    mesh = dm.initial_mesh(SQ, 150, kind="random", seed=2)
-    odt = dm.optimize(mesh, "odt", max_steps=20, domain=SQ, warm_start=10)
-    assert [s["stage"] for s in odt.stages] == ["lbfgs (cvt) warm start", "odt-fixed-point"]
-    assert odt.stages[0]["n_steps"] <= 10 and odt.n_steps <= 20
+    # the warm start's run through `optimize` (its stages, their step counts): CI's
+    # tests/test_checkpoint.py::test_resume_after_a_warm_start_reads_it_from_the_checkpoint
+    # (an optimize here compiled the CVT L-BFGS loop once more, 40 s of CI)

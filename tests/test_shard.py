@@ -132,8 +132,19 @@ def test_sharded_optimize_equals_single_device(report):
     assert report["solve_steps"] == [5, 5]
 
 
-def test_cvt_energy_on_a_padded_mesh_equals_single_device(report):
-    assert report["cvt_padded"] > 0  # the keys e_cvt, g_cvt: the test above
+@pytest.mark.slow  # 25 s more in a subprocess; CI keeps the padding kernels check below
+def test_cvt_energy_on_a_padded_sharded_mesh_equals_single_device():
+    run = subprocess.run(
+        [sys.executable, str(SCRIPTS / "shard_cvt_check.py")],
+        env=_env(4),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    out = json.loads(run.stdout.strip().splitlines()[-1])
+    assert out["padded"] > 0
+    assert out["rel_e"] <= 1e-12 and out["rel_g"] <= 1e-12, out
 
 
 @pytest.mark.slow  # 50 s more in the subprocess; the kernels are checked below in CI

@@ -4,8 +4,8 @@ as argument, also saves there the meshes (`meshes.npz`) and the four-device resu
 `shard_common` (`four_devices.npz`), which tests/scripts/multiprocess_check.py must
 reproduce with two processes.
 
-The ODT and CVT checks use a mesh whose triangle count is not a multiple of 4
-(`shard_mesh` pads it).
+The checks use a mesh whose triangle count is not a multiple of 4 (`shard_mesh` pads
+it); the CVT energy on it is tests/scripts/shard_cvt_check.py (slow).
 """
 
 import json
@@ -83,11 +83,4 @@ out = {
     "solve_steps": [int(single["solve_steps"]), int(multi["solve_steps"])],
 }
 
-# -- CVT on the same padded mesh: energy and gradient ----------------------------------------
-dmesh, _ = dm.flip_to_delaunay(moved)
-cvt = dm.CVTEnergy(domain=dm.unit_square())
-cvt_work = jax.jit(lambda m: jax.value_and_grad(cvt)(m.points, m))
-(e1, g1), (e4, g4) = cvt_work(dmesh), cvt_work(dm.shard_mesh(dmesh))
-out["rel"]["e_cvt"], out["rel"]["g_cvt"] = rel(e4, e1), rel(g4, g1)
-out["cvt_padded"] = int(dm.shard_mesh(dmesh).n_triangles - dmesh.n_triangles)
 print(json.dumps(out))
