@@ -7,6 +7,8 @@ interpolation error $Q(\\mathcal{T}, f, p)$ of ``002_37b963742fc69a97.txt`` Defi
 
 from __future__ import annotations
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
@@ -37,6 +39,7 @@ def edge_lengths(mesh: Mesh) -> Float[Array, "n_triangles 3"]:
     )
 
 
+@eqx.filter_jit
 def angles(mesh: Mesh, *, degrees: bool = False) -> Float[Array, "n_triangles 3"]:
     """Interior angle at each corner, by $\\operatorname{atan2}(|u\\times v|, u\\cdot v)$."""
     ang = corner_angles(mesh.points[mesh.triangles])
@@ -51,18 +54,21 @@ def corner_angles(p: Float[Array, "n_triangles 3 2"]) -> Float[Array, "n_triangl
     return jnp.arctan2(jnp.abs(cross), jnp.sum(u * v, axis=-1))
 
 
+@eqx.filter_jit
 def min_angle(mesh: Mesh, *, degrees: bool = False) -> Float[Array, ""]:
     """Smallest interior angle of the mesh (padding triangles, `pad_mesh`, left out)."""
     ang = angles(mesh, degrees=degrees)
     return jnp.min(jnp.where(is_padding(mesh.triangles)[:, None], jnp.inf, ang))
 
 
+@eqx.filter_jit
 def max_angle(mesh: Mesh, *, degrees: bool = False) -> Float[Array, ""]:
     """Largest interior angle of the mesh (padding triangles left out)."""
     ang = angles(mesh, degrees=degrees)
     return jnp.max(jnp.where(is_padding(mesh.triangles)[:, None], -jnp.inf, ang))
 
 
+@eqx.filter_jit
 def radius_ratio(mesh: Mesh) -> Float[Array, " n_triangles"]:
     """$2r/R$ per triangle (1 for equilateral, 0 for degenerate).
 
@@ -73,6 +79,7 @@ def radius_ratio(mesh: Mesh) -> Float[Array, " n_triangles"]:
     return 16.0 * area * area / (jnp.sum(ell, axis=-1) * jnp.prod(ell, axis=-1))
 
 
+@eqx.filter_jit
 def count_inverted(mesh: Mesh, *, rtol: float = 1e-12) -> Int[Array, ""]:
     """Number of triangles that are inverted (clockwise) or degenerate.
 
@@ -226,12 +233,18 @@ def _sup_error_sampled(mesh, f, order):
 def mesh_quality(mesh: Mesh) -> dict[str, float]:
     """A summary dict: angle extremes (degrees), radius ratios, inverted count (padding
     triangles left out)."""
+    q = jax.device_get(_quality(mesh))  # one program and one transfer
+    return {k: int(v) if k == "n_inverted" else float(v) for k, v in q.items()}
+
+
+@eqx.filter_jit
+def _quality(mesh):
     real = ~is_padding(mesh.triangles)
     rr = radius_ratio(mesh)
     return {
-        "min_angle_deg": float(min_angle(mesh, degrees=True)),
-        "max_angle_deg": float(max_angle(mesh, degrees=True)),
-        "mean_radius_ratio": float(jnp.mean(rr, where=real)),
-        "min_radius_ratio": float(jnp.min(rr, where=real, initial=jnp.inf)),
-        "n_inverted": int(count_inverted(mesh)),
+        "min_angle_deg": min_angle(mesh, degrees=True),
+        "max_angle_deg": max_angle(mesh, degrees=True),
+        "mean_radius_ratio": jnp.mean(rr, where=real),
+        "min_radius_ratio": jnp.min(rr, where=real, initial=jnp.inf),
+        "n_inverted": count_inverted(mesh),
     }

@@ -40,7 +40,6 @@ from ._fast import loop_metrics
 from ._flip import DEFAULT_RTOL, default_capacity
 from ._free import check_free_sites, free_site_mesh, has_ghosts, is_free_site_start
 from ._functions import SquaredNorm
-from ._geometry import signed_areas
 from ._mesh import (
     Mesh,
     VertexKind,
@@ -398,7 +397,10 @@ def make_optimizer(
             Mesh.from_arrays(
                 np.asarray(checked.points), np.asarray(checked.triangles), domain=domain
             )
-        area = jnp.sum(jnp.abs(signed_areas(checked.points, checked.triangles)))
+        # on the host: the mesh is concrete here, and op by op this was six dispatches
+        p = np.asarray(checked.points, dtype=np.float64)[np.asarray(checked.triangles)]
+        e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+        area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum()
         scale = float(2.0 * area / mesh.n_points)
     energy.validate(checked)
     energy = energy.for_mesh(checked)

@@ -66,6 +66,12 @@ def _traced(mesh) -> bool:
     return isinstance(mesh.points, jax.core.Tracer)
 
 
+@eqx.filter_jit
+def _check_points(points, triangles, degree: int):
+    # one compiled program: op by op, the quadrature points were a dozen dispatches
+    return quadrature_points(points, triangles, degree)[0]
+
+
 class AbstractEnergy(eqx.Module):
     """A mesh energy $E(P)$ at fixed connectivity, differentiable in the points and in the
     parameters of its density (and convex function).
@@ -153,7 +159,7 @@ class AbstractEnergy(eqx.Module):
         n_bad = int(count_inverted(mesh))
         if n_bad:
             raise ValueError(f"`mesh` has {n_bad} inverted or degenerate triangles.")
-        x, _ = quadrature_points(mesh.points, mesh.triangles, max(self.quad_degree, 1))
+        x = _check_points(mesh.points, mesh.triangles, max(self.quad_degree, 1))
         pts = np.concatenate([host_array(mesh.points), host_array(x).reshape(-1, 2)])
         check_density(self.rho, pts, "rho")
         self.check(mesh)
