@@ -257,10 +257,14 @@ def _s(x):
 
 
 def table(doc):
-    meta = doc["meta"]
+    metas = doc["meta"] if isinstance(doc["meta"], list) else [doc["meta"]]
+    meta = metas[0]
+    runs = "; ".join(
+        f"{m['date']}, {m['cpus']} CPUs ({m['machine']}), Python {m['python']}: `{m['command']}`"
+        for m in metas
+    )
     lines = [
-        f"Measured {meta['date']}, {meta['cpus']} CPUs ({meta['machine']}), "
-        f"Python {meta['python']}; `{meta['command']}`. Target: N·E_CVT ≤ "
+        f"Measured {runs}. Target: N·E_CVT ≤ "
         f"{TARGET['cvt']} (CVT) or N_T·Q_ODT ≤ {TARGET['odt']} (ODT) with min angle ≥ "
         f"{MIN_ANGLE:.0f}°, within {meta['max_steps']} iterations (+ the ODT warm start"
         + (
@@ -323,6 +327,12 @@ def main():
     )
     ap.add_argument("--table", action="store_true", help="only rewrite the README table")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    ap.add_argument(
+        "--append",
+        action="store_true",
+        help="add the rows to the results file (a row of the same N, seed, peer and method "
+        "is replaced) and its command to the file's list (same --max-steps and budget)",
+    )
     args = ap.parse_args()
     out = os.path.join(args.out, "time_to_quality.json")
     if args.table:
@@ -331,6 +341,12 @@ def main():
 
             replace_section("time_to_quality_peers", table(json.load(fh)))
         return
+    if args.append and os.path.exists(out):  # checked before the work, not after it
+        with open(out) as fh:
+            first = json.load(fh)["meta"]
+        first = first[0] if isinstance(first, list) else first
+        if (first["max_steps"], first.get("peer_budget_s")) != (args.max_steps, args.peer_budget_s):
+            raise SystemExit("--append: --max-steps and --peer-budget-s must match the file's")
     try:
         import CGAL  # noqa: F401
 
@@ -366,6 +382,17 @@ def main():
         command=" ".join(["benchmarks/bench_time_to_quality.py", *sys.argv[1:]]),
     )
     doc = dict(meta=meta, rows=rows)
+    if args.append and os.path.exists(out):
+        with open(out) as fh:
+            old = json.load(fh)
+        metas = old["meta"] if isinstance(old["meta"], list) else [old["meta"]]
+
+        def key(r):
+            return (r["n"], r["seed"], r["peer"], r["method"])
+
+        new = {key(r) for r in rows}
+        kept = [r for r in old["rows"] if key(r) not in new]
+        doc = dict(meta=[*metas, meta], rows=kept + rows)
     write_text_atomic(out, json.dumps(doc, indent=1))
     os.remove(partial)
     if os.path.abspath(args.out) == os.path.abspath(
