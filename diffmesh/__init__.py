@@ -62,7 +62,11 @@ from ._functions import (
     QuadraticForm as QuadraticForm,
     SquaredNorm as SquaredNorm,
 )
-from ._generate import generate_mesh as generate_mesh, split_uniform as split_uniform
+from ._generate import (
+    coarse_start as coarse_start,
+    generate_mesh as generate_mesh,
+    split_uniform as split_uniform,
+)
 from ._geometry import (
     circumcenters as circumcenters,
     lifted_orient as lifted_orient,

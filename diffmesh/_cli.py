@@ -191,12 +191,24 @@ def _where(metrics: dict, interrupts: _Interrupts) -> str:
 
 
 def _summary(metrics: dict) -> str:
+    levels = metrics.get("levels")
+    if levels:  # mesh.kind=multilevel: the finest level's run, after the coarser ones
+        sizes = " -> ".join(str(r["n_points"]) for r in levels)
+        steps = "+".join(str(r["n_steps"]) for r in levels)
+        ran = f"{len(levels)} levels ({sizes} vertices, {steps} iterations); the last"
+        timing = f"{metrics['wall_time_s']:.2f} s (compilation {metrics['compile_time_s']:.2f} s)"
+    else:
+        ran = "after"
+        timing = (
+            f"{metrics['wall_time_s']:.2f} s (compile + first chunk "
+            f"{metrics['compile_time_s']:.2f} s)"
+        )
     return (
-        f"{metrics['energy']} {metrics['method']}: {metrics['result']} after "
+        f"{metrics['energy']} {metrics['method']}: {metrics['result']} {ran} "
         f"{metrics['iterations']} iterations, E {metrics['initial_energy']:.6g} -> "
         f"{metrics['final_energy']:.6g}, min angle {metrics['min_angle_deg']:.2f}°, "
         f"max angle {metrics['max_angle_deg']:.2f}°, {metrics['n_flips_total']} flips, "
-        f"{metrics['wall_time_s']:.2f} s (compile + first chunk {metrics['compile_time_s']:.2f} s)"
+        f"{timing}"
     )
 
 

@@ -34,7 +34,7 @@ class ConfigError(ValueError):
 
 
 DOMAINS = ("unit_square", "rectangle", "disk", "l_shape", "square_with_hole")
-MESH_KINDS = ("random", "jittered", "triangle")
+MESH_KINDS = ("random", "jittered", "triangle", "multilevel")
 DENSITIES = ("uniform", "gaussian_bumps", "tanh_front")
 CONVEX = ("squared_norm", "quadratic_form", "exp_squared_norm")
 ENERGIES = ("odt", "cvt")
@@ -54,11 +54,18 @@ class DomainConfig:
 
 @dataclass
 class MeshConfig:
-    """The initial mesh: about `n` vertices, generator `kind`, random `seed`."""
+    """The initial mesh: about `n` vertices, generator `kind`, random `seed`.
+
+    `kind=multilevel` runs `dm.generate_mesh` instead of one optimisation: a random start
+    of about `n / 4^L` vertices (at least `coarse`) optimised for `solver.max_steps`
+    iterations, then L times a 1:4 split and `level_steps` iterations (`solver.method`
+    and the solver options on every level)."""
 
     n: int = 2000
     kind: str = "random"
     seed: int = 0
+    coarse: int = 1500
+    level_steps: int = 30
 
 
 @dataclass
@@ -482,6 +489,15 @@ def validate_config(cfg: DictConfig) -> None:
 
     positive("mesh.n", 3)  # as initial_mesh
     positive("mesh.seed", 0)
+    positive("mesh.coarse")
+    positive("mesh.level_steps")
+    if cfg.mesh.kind == "multilevel":
+        for key in ("output.checkpoint_every", "output.resume"):
+            if OmegaConf.select(cfg, key):
+                raise ConfigError(
+                    f"config key {key!r}: checkpoints are not supported with "
+                    "mesh.kind=multilevel (each level is a new mesh); leave it unset."
+                )
     positive("solver.chunk")
     positive("domain.n_sides", 3)
     s = cfg.solver

@@ -23,7 +23,7 @@ from ._solution import Solution
 from ._solve import default_method, optimize
 
 
-__all__ = ["generate_mesh", "split_uniform"]
+__all__ = ["coarse_start", "generate_mesh", "split_uniform"]
 
 
 def split_uniform(mesh: Mesh, domain: Polygon | None = None) -> Mesh:
@@ -74,6 +74,20 @@ def _counts_after(n: int, t: int, b: int, levels: int) -> int:
     return n
 
 
+def _levels(n: int, coarse: int) -> int:
+    levels = 0
+    while n / 4 ** (levels + 1) >= coarse:
+        levels += 1
+    return levels
+
+
+def coarse_start(domain, n: int, *, seed: int = 0, coarse: int = 1500) -> Mesh:
+    """The random level-0 start `generate_mesh(domain, n, seed=seed, coarse=coarse)`
+    optimises first (what `diffmesh run` writes as `initial.vtu` for
+    `mesh.kind=multilevel`)."""
+    return _coarse_start(domain, int(n), _levels(int(n), coarse), seed)[0]
+
+
 def _coarse_start(domain, n, levels, seed):
     """The level-0 start whose `levels` splits give about `n` vertices (a few secant
     steps on its size; the count after splitting is exact, so only the start's boundary
@@ -104,6 +118,7 @@ def generate_mesh(
     method: str | None = None,
     coarse_steps: int = 300,
     level_steps: int = 30,
+    stop=None,
     **options,
 ) -> Solution:
     """A near-optimal mesh of `domain` with about `n` vertices, coarse to fine.
@@ -123,6 +138,9 @@ def generate_mesh(
     - `method`: as `optimize` (default: the energy's fixed point).
     - `coarse_steps`, `level_steps`: most iterations on the coarse level and on each
       finer level.
+    - `stop`: optional callable asked before each level after the first; when it returns
+      true the run ends with the last optimised level (fewer vertices than `n`; its
+      `levels` records say how many levels ran).
     - `options`: `SolverOptions` fields passed to every level's `optimize`. Unless
       `fix_boundary` is given, boundary vertices stay where the start put them (evenly
       spaced at the hexagonal spacing, the 1-D CVT of the boundary trace for uniform
@@ -152,9 +170,7 @@ def generate_mesh(
         # on the domain itself, before any work (the energies check it again per mesh)
         probe = initial_mesh(domain, min(int(n), 2000), seed=seed)
         check_density(as_density(rho), np.asarray(probe.points), "rho")
-    levels = 0
-    while n / 4 ** (levels + 1) >= coarse:
-        levels += 1
+    levels = _levels(int(n), coarse)
     mesh, _ = _coarse_start(domain, int(n), levels, seed)
     if method is None:
         method = default_method(energy)
@@ -168,6 +184,8 @@ def generate_mesh(
     records = []
     sol = None
     for level in range(levels + 1):
+        if level > 0 and sol is not None and stop is not None and stop():
+            break
         if level > 0:
             mesh = split_uniform(sol.mesh, domain)
             mesh, _ = flip_to_delaunay(mesh)

@@ -17,6 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from ._checkpoint import CHECKPOINT_NAME, checkpoints
 from ._config import build_convex, build_density, build_domain, solver_options
+from ._generate import coarse_start, generate_mesh
 from ._initial import initial_mesh
 from ._metrics import mesh_quality
 from ._options import SolverOptions
@@ -169,7 +170,11 @@ def build_start(cfg: DictConfig):
     **Returns:** `(mesh, kwargs)`.
     """
     domain = build_domain(cfg)
-    mesh = initial_mesh(domain, int(cfg.mesh.n), kind=cfg.mesh.kind, seed=int(cfg.mesh.seed))
+    n, seed = int(cfg.mesh.n), int(cfg.mesh.seed)
+    if cfg.mesh.kind == "multilevel":
+        mesh = coarse_start(domain, n, seed=seed, coarse=int(cfg.mesh.coarse))
+    else:
+        mesh = initial_mesh(domain, n, kind=cfg.mesh.kind, seed=seed)
     kwargs = dict(
         rho=build_density(cfg),
         u=build_convex(cfg) if cfg.solver.energy == "odt" else None,
@@ -223,18 +228,21 @@ def run_experiment(
     mesh, kwargs = build_start(cfg)
     write_mesh(out / "initial.vtu", mesh)
     s = cfg.solver
-    sol, interrupted = optimize(
-        mesh,
-        s.energy,
-        s.method,
-        **kwargs,
-        chunk=int(s.chunk),
-        progress=progress,
-        stop=stop,
-        checkpoint_every=every,
-        checkpoint_dir=out if every is not None else None,
-        resume=out / CHECKPOINT_NAME if resume else False,
-    )
+    if cfg.mesh.kind == "multilevel":
+        sol, interrupted = _generate(cfg, kwargs, stop)
+    else:
+        sol, interrupted = optimize(
+            mesh,
+            s.energy,
+            s.method,
+            **kwargs,
+            chunk=int(s.chunk),
+            progress=progress,
+            stop=stop,
+            checkpoint_every=every,
+            checkpoint_dir=out if every is not None else None,
+            resume=out / CHECKPOINT_NAME if resume else False,
+        )
     h = sol.history
     quality = mesh_quality(sol.mesh)
     metrics = {
@@ -256,6 +264,10 @@ def run_experiment(
         "seed": int(cfg.mesh.seed),
         "max_steps": int(s.max_steps),
     }
+    if sol.levels is not None:
+        # the history (and so the iterations, flips and inversion counts) is the finest
+        # level's; every level's count and steps are in `levels`
+        metrics["levels"] = [dict(r) for r in sol.levels]
     write_mesh(out / "mesh.vtu", sol.mesh)
     write_text_atomic(out / "history.csv", history_csv(h))
     if cfg.output.figures and not interrupted:  # an interrupted run stops quickly
@@ -276,6 +288,44 @@ def run_experiment(
     # last: a folder with metrics.json is a run that ended (finished or interrupted)
     write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     return metrics, out
+
+
+def _generate(cfg, kwargs, stop):
+    """`generate_mesh` for `mesh.kind=multilevel`: `(solution, interrupted)`; `stop` is
+    asked between levels."""
+    options = kwargs["options"]
+    defaults = SolverOptions()
+    # only the options the config sets: generate_mesh treats a given `fix_boundary` or
+    # `warm_start` differently from an absent one
+    given = {
+        f.name: getattr(options, f.name)
+        for f in dataclasses.fields(options)
+        if f.name != "max_steps" and getattr(options, f.name) != getattr(defaults, f.name)
+    }
+    stopped = []
+
+    def asked():
+        if stop is not None and stop():
+            stopped.append(True)
+        return bool(stopped)
+
+    s = cfg.solver
+    extra = {"u": kwargs["u"]} if s.energy == "odt" else {}
+    sol = generate_mesh(
+        kwargs["domain"],
+        int(cfg.mesh.n),
+        s.energy,
+        rho=kwargs["rho"],
+        seed=int(cfg.mesh.seed),
+        coarse=int(cfg.mesh.coarse),
+        method=s.method,
+        coarse_steps=int(s.max_steps),
+        level_steps=int(cfg.mesh.level_steps),
+        stop=asked,
+        **extra,
+        **given,
+    )
+    return sol, bool(stopped)
 
 
 def run_failed(metrics: dict) -> str | None:

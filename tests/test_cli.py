@@ -9,6 +9,7 @@ from pathlib import Path
 import matplotlib.image
 import numpy as np
 import pytest
+from test_generate import GENERATE_CI, check_generated
 
 import diffmesh as dm
 from diffmesh._cli import main
@@ -38,7 +39,8 @@ def test_configs_exist():
 # density, L-BFGS and metric paths run in CI through tests/test_optimize.py and
 # tests/test_methods.py). Every config, these included, is loaded, validated and turned
 # into its domain, density, convex function and options in CI by the test below.
-SLOW_CONFIGS = {"cvt_hole", "cvt_density", "cvt_lbfgs_square", "odt_anisotropic"}
+# generate_square: tests/test_cli.py::test_multilevel_run_is_generate_mesh runs multilevel.
+SLOW_CONFIGS = {"cvt_hole", "cvt_density", "cvt_lbfgs_square", "odt_anisotropic", "generate_square"}
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.stem)
@@ -95,6 +97,46 @@ def test_run_writes_every_file_and_metrics_agree_with_the_mesh(tmp_path, capsys)
         assert img.ndim == 3 and min(img.shape[:2]) > 100
     cfg = load_config(out / "config.yaml")  # the resolved config loads back
     assert cfg.mesh.n == 80
+
+
+def test_multilevel_run_is_generate_mesh(tmp_path, capsys):
+    """`mesh.kind=multilevel` runs `dm.generate_mesh` (test_generate.GENERATE_CI, whose
+    count, validity and quality are checked here for CI): the same mesh,
+    its levels in metrics.json and the summary, the coarse start as initial.vtu; a stop
+    between levels ends the run after the coarse one; checkpoints are refused."""
+    from diffmesh._run import run_experiment
+
+    out = tmp_path / "ml"
+    g = GENERATE_CI
+    args = ["mesh=multilevel", f"mesh.n={g['n']}", f"mesh.coarse={g['coarse']}"]
+    args += [f"mesh.seed={g['seed']}", "solver=cvt", f"solver.max_steps={g['coarse_steps']}"]
+    args += [f"mesh.level_steps={g['level_steps']}"]
+    assert main(["run", *args, "output.figures=false", f"output_dir={out}"]) == 0
+    said = capsys.readouterr().out
+    sq = dm.unit_square()
+    kw = {k: v for k, v in g.items() if k != "n"}
+    ref = dm.generate_mesh(sq, g["n"], **kw)
+    check_generated(ref, g["n"], sq)  # the count and quality generate_mesh claims
+    mesh = dm.read_mesh(out / "mesh.vtu")
+    assert np.array_equal(np.asarray(mesh.points), np.asarray(ref.mesh.points))
+    assert np.array_equal(np.asarray(mesh.triangles), np.asarray(ref.mesh.triangles))
+    start = dm.read_mesh(out / "initial.vtu")
+    coarse = dm.coarse_start(sq, g["n"], seed=g["seed"], coarse=g["coarse"])
+    assert np.array_equal(np.asarray(start.points), np.asarray(coarse.points))
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert [lv["n_points"] for lv in metrics["levels"]] == [lv["n_points"] for lv in ref.levels]
+    assert [lv["n_steps"] for lv in metrics["levels"]] == [g["coarse_steps"], g["level_steps"]]
+    assert metrics["n_vertices"] == ref.mesh.n_points
+    assert metrics["iterations"] == g["level_steps"]  # the finest level's history
+    steps = f"{g['coarse_steps']}+{g['level_steps']}"
+    assert f"2 levels ({start.n_points} -> {mesh.n_points} vertices, {steps} iterations)" in said
+    # asked between the levels: ends after the coarse one, written as interrupted
+    cfg = load_config(None, [*args, "output.figures=false"])
+    metrics, _ = run_experiment(cfg, tmp_path / "stopped", stop=lambda: True)
+    assert metrics["result"] == "interrupted"
+    assert [lv["n_points"] for lv in metrics["levels"]] == [start.n_points]
+    assert main(["run", *args, "output.checkpoint_every=10"]) == 2
+    assert "output.checkpoint_every" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(

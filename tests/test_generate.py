@@ -53,10 +53,14 @@ def test_split_uniform_is_a_valid_nested_refinement(domain):
     assert dm.check_mesh(fine) == []
 
 
-def test_generate_mesh_count_validity_and_quality():
-    sq = dm.unit_square()
-    n = 2500
-    sol = dm.generate_mesh(sq, n, coarse=500, coarse_steps=150, level_steps=20, seed=4)
+GENERATE_CI = dict(n=2500, coarse=500, coarse_steps=150, level_steps=20, seed=4)
+"""The `generate_mesh` call of CI: tests/test_cli.py::test_multilevel_run_is_generate_mesh
+runs it through `diffmesh run mesh=multilevel` and `check_generated` on it (one
+computation for both; it compiles a loop per level, about 30 s)."""
+
+
+def check_generated(sol, n, domain):
+    """The count, validity and quality `generate_mesh` claims, on the unit square."""
     m = sol.mesh
     assert abs(m.n_points - n) <= 0.02 * n
     assert [lv["n_points"] for lv in sol.levels][-1] == m.n_points
@@ -65,13 +69,21 @@ def test_generate_mesh_count_validity_and_quality():
     assert int(dm.count_illegal(m)) == 0
     ang = _angles(m)
     assert ang.min() >= 30.0 and ang.max() <= 120.0
-    ne = m.n_points * float(dm.CVTEnergy(domain=sq)(m.points, m))
+    ne = m.n_points * float(dm.CVTEnergy(domain=domain)(m.points, m))
     # measured 0.1692 here (seed 4); the boundary layer keeps small meshes above the hexagonal
     # bound, which no mesh beats
     assert HEX_CVT < ne < 0.172
-    corners = np.asarray(sq.vertices)
+    corners = np.asarray(domain.vertices)
     for c in corners:
         assert np.min(np.linalg.norm(np.asarray(m.points) - c, axis=1)) == 0.0
+
+
+@pytest.mark.slow  # CI: tests/test_cli.py::test_multilevel_run_is_generate_mesh (the same run)
+def test_generate_mesh_count_validity_and_quality():
+    sq = dm.unit_square()
+    kw = dict(GENERATE_CI)
+    n = kw.pop("n")
+    check_generated(dm.generate_mesh(sq, n, **kw), n, sq)
 
 
 def test_generate_mesh_bad_input():
