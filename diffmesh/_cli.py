@@ -203,6 +203,9 @@ def _summary(metrics: dict) -> str:
             f"{metrics['wall_time_s']:.2f} s (compile + first chunk "
             f"{metrics['compile_time_s']:.2f} s)"
         )
+    target = metrics.get("angle_target")
+    if target and not target["met"]:
+        timing += f"; angle target not met: {target['reason']}"
     return (
         f"{metrics['energy']} {metrics['method']}: {metrics['result']} {ran} "
         f"{metrics['iterations']} iterations, E {metrics['initial_energy']:.6g} -> "

@@ -124,6 +124,20 @@ class Polygon(eqx.Module):
         """All boundary segments `(n_segments, 2, 2)`, the domain on their left."""
         return np.concatenate([_loop_segments(v) for v in self.loops])
 
+    def corner_angles(self) -> np.ndarray:
+        """The domain's interior angle (degrees) at every loop vertex, in the order of
+        `loops` (at a vertex where a hole is convex it measures more than 180). The
+        triangles at a corner of angle $\theta$ split it, so one of them has an angle of
+        at most $\theta$: no mesh of the domain has a min angle above its smallest."""
+        out = []
+        for v in self.loops:
+            d_in = v - np.roll(v, 1, axis=0)
+            d_out = np.roll(v, -1, axis=0) - v
+            cross = d_in[:, 0] * d_out[:, 1] - d_in[:, 1] * d_out[:, 0]
+            turn = np.arctan2(cross, np.sum(d_in * d_out, axis=1))  # left turns positive
+            out.append(180.0 - np.degrees(turn))
+        return np.concatenate(out)
+
     @property
     def area(self) -> float:
         """$|\\Omega|$: outer area minus hole areas."""

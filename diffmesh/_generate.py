@@ -19,6 +19,7 @@ from ._domain import Polygon
 from ._flip import flip_to_delaunay
 from ._initial import initial_mesh
 from ._mesh import Mesh, VertexKind
+from ._metrics import mesh_quality
 from ._solution import Solution
 from ._solve import default_method, optimize
 
@@ -153,7 +154,10 @@ def generate_mesh(
 
     **Returns:** the finest level's `Solution` (its `history` is that level's; its
     `wall_time_s` and `compile_time_s` cover all levels; `levels` lists each level's
-    `n_points`, `n_steps`, `result` and `wall_time_s`).
+    `n_points`, `n_steps`, `result` and `wall_time_s`; `quality` says whether every
+    angle is within [`MIN_ANGLE`, `MAX_ANGLE`] degrees: `min_angle_deg`,
+    `max_angle_deg`, `met`, and `reason` when not met: a domain corner sharper than
+    `MIN_ANGLE` (no mesh can meet it), or the iterations given did not reach it).
     """
     if not isinstance(domain, Polygon):
         raise ValueError(f"`domain` must be a diffmesh.Polygon, got {type(domain).__name__}.")
@@ -223,4 +227,34 @@ def generate_mesh(
         wall_time_s=time.perf_counter() - t0,
         compile_time_s=compile_s,
         levels=tuple(records),
+        quality=angle_report(sol.mesh, domain),
     )
+
+
+MIN_ANGLE, MAX_ANGLE = 30.0, 120.0
+"""The angle target `generate_mesh` reports on (degrees; issue 12's)."""
+
+
+def angle_report(mesh: Mesh, domain: Polygon) -> dict:
+    """`{min_angle_deg, max_angle_deg, met, reason}` of `mesh` against the target
+    [`MIN_ANGLE`, `MAX_ANGLE`]; `reason` (None when met) names a domain corner sharper
+    than `MIN_ANGLE`, which no mesh can meet, before anything else."""
+    quality = mesh_quality(mesh)
+    lo, hi = quality["min_angle_deg"], quality["max_angle_deg"]
+    met = lo >= MIN_ANGLE and hi <= MAX_ANGLE
+    reason = None
+    corners = domain.corner_angles()
+    k = int(np.argmin(corners))
+    if corners[k] < MIN_ANGLE:
+        at = np.concatenate(domain.loops)[k].tolist()
+        reason = (
+            f"the domain's corner at {at} measures {corners[k]:.1f} degrees: a triangle "
+            f"there has an angle of at most that, so a min angle >= {MIN_ANGLE:.0f} "
+            "cannot be met"
+        )
+    elif not met:
+        reason = (
+            f"not reached with the iterations given (min {lo:.1f}, max {hi:.1f} degrees): "
+            "raise coarse_steps / level_steps"
+        )
+    return dict(min_angle_deg=lo, max_angle_deg=hi, met=met, reason=reason)

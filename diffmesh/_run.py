@@ -268,6 +268,7 @@ def run_experiment(
         # the history (and so the iterations, flips and inversion counts) is the finest
         # level's; every level's count and steps are in `levels`
         metrics["levels"] = [dict(r) for r in sol.levels]
+        metrics["angle_target"] = dict(sol.quality)
     write_mesh(out / "mesh.vtu", sol.mesh)
     write_text_atomic(out / "history.csv", history_csv(h))
     if cfg.output.figures and not interrupted:  # an interrupted run stops quickly

@@ -60,7 +60,9 @@ class Solution(eqx.Module):
     `jit`). From `optimize` the history holds NumPy arrays of length `n_steps + 1`; from
     `Optimizer.solve` JAX arrays of length `max_steps + 1`, zero after `n_steps`.
     `levels` (from `generate_mesh`): one dict per level; `stages` (from `optimize` with
-    `warm_start`): the warm start's and the method's steps and times.
+    `warm_start`): the warm start's and the method's steps and times; `quality` (from
+    `generate_mesh`): whether the mesh meets the angle target (`generate_mesh`'s
+    docstring), and why not.
     """
 
     mesh: Mesh
@@ -71,6 +73,7 @@ class Solution(eqx.Module):
     compile_time_s: float | None = None
     levels: tuple | None = None
     stages: tuple | None = None
+    quality: dict | None = None
 
     @property
     def result_name(self) -> str:

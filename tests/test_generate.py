@@ -76,6 +76,21 @@ def check_generated(sol, n, domain):
     corners = np.asarray(domain.vertices)
     for c in corners:
         assert np.min(np.linalg.norm(np.asarray(m.points) - c, axis=1)) == 0.0
+    assert sol.quality["met"] and sol.quality["reason"] is None
+    assert sol.quality["min_angle_deg"] == pytest.approx(ang.min(), abs=1e-9)
+
+
+def test_a_target_no_mesh_can_meet_is_reported_not_chased():
+    """A domain corner of 16.7 degrees: every mesh has an angle <= 16.7 there (the
+    corner's triangles split it), so the 30-degree target cannot be met; the result says
+    which corner, after the iterations it was given (no loop that chases it)."""
+    tri = dm.Polygon([[0.0, 0.0], [1.0, 0.0], [0.0, 0.3]])
+    assert np.degrees(np.arctan2(0.3, 1.0)) == pytest.approx(tri.corner_angles().min())
+    sol = dm.generate_mesh(tri, 200, coarse_steps=20, level_steps=5)
+    q = sol.quality
+    assert not q["met"] and "[1.0, 0.0]" in q["reason"] and "16.7 degrees" in q["reason"]
+    assert q["min_angle_deg"] <= tri.corner_angles().min() + 1e-9
+    assert sum(lv["n_steps"] for lv in sol.levels) <= 20
 
 
 @pytest.mark.slow  # CI: tests/test_cli.py::test_multilevel_run_is_generate_mesh (the same run)
