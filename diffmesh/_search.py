@@ -1,8 +1,9 @@
 """The line search of the fixed-point methods: cut to validity, flip, backtrack.
 
 A step never leaves an inverted triangle: it is limited by `max_feasible_step` (times a
-safety factor), and vertices whose triangles would block half a step wait; then it is
-halved until the energy of the flipped mesh does not increase.
+safety factor), and vertices whose triangles would block half a step are slowed, or
+wait (`hold_blocking`); then it is halved until the energy of the flipped mesh does not
+increase.
 """
 
 from __future__ import annotations
@@ -15,29 +16,50 @@ from ._boundary import feasible_steps, max_feasible_step
 from ._dtype import rounding_floor
 
 
-def hold_blocking(p, tri, d, safety, fraction, max_rounds: int = 16):
-    """`(d with held vertices zeroed, largest feasible step of it)`: the vertices of
-    every triangle that would invert before `fraction` of the step (times `safety`) are
-    held. Repeated, because holding a vertex changes the relative motion of its
-    neighbours' triangles (measured: a graded start with a vertex 1e-8 from the
-    boundary stalled the ODT fixed point after one round); the held set only grows, and
-    a triangle with all its vertices held cannot block."""
+def hold_blocking(p, tri, d, safety, fraction, max_rounds: int = 16, scale_rounds: int = 8):
+    """`(d with the blocking vertices slowed or held, largest feasible step of it)`.
+
+    A triangle blocks when it would invert before `fraction` of the step (times
+    `safety`). For `scale_rounds` rounds the vertices of every blocking triangle are
+    slowed, each by the smallest factor among its blocking triangles, so that the
+    triangle alone would block only at twice `fraction`; after that, the vertices of
+    triangles still blocking are held (zero step). Repeated, because changing a vertex's
+    step changes the relative motion of its neighbours' triangles (measured: a graded
+    start with a vertex 1e-8 from the boundary stalled the ODT fixed point after one
+    round); the factors only shrink, and a triangle with all its vertices held cannot
+    block.
+
+    Why slow before holding: held vertices can stay held. Measured at N = 1e6 from a
+    uniform random start (CVT Lloyd and L-BFGS, 300 iterations): two interior vertices
+    1e-5 and 1e-4 below a side, whose steps into the mesh cross each other, were held
+    at every iteration and left a triangle of 0.64 degrees; slowed, they approach the
+    crossing and the flips after the step resolve it.
+    """
     n = p.shape[0]
 
-    def blocking(dw):
-        return safety * feasible_steps(p, tri, dw) < fraction
+    def step_of(dw):
+        return safety * feasible_steps(p, tri, dw)
 
     def cond(c):
         it, _, dw = c
-        return (it < max_rounds) & jnp.any(blocking(dw))
+        return (it < max_rounds) & jnp.any(step_of(dw) < fraction)
 
     def body(c):
-        it, held, dw = c
-        hit = jnp.where(blocking(dw)[:, None], tri, n).reshape(-1)
-        held = held.at[hit].set(True, mode="drop")
-        return it + 1, held, jnp.where(held[:, None], 0.0, d)
+        it, scale, dw = c
+        a = step_of(dw)
+        blocks = a < fraction
+        # a triangle slowed by c alone blocks at a / c: c = a / (2 fraction); zero
+        # (held) once the rounds of slowing are spent
+        factor = jnp.where(it < scale_rounds, jnp.clip(a / (2.0 * fraction), 0.0, 1.0), 0.0)
+        factor = jnp.where(blocks, factor, 1.0)
+        hit = jnp.where(blocks[:, None], tri, n)
+        per_vertex = (
+            jnp.ones(n, dtype=p.dtype).at[hit.reshape(-1)].min(jnp.repeat(factor, 3), mode="drop")
+        )
+        scale = scale * per_vertex
+        return it + 1, scale, scale[:, None] * d
 
-    _, _, d = jax.lax.while_loop(cond, body, (0, jnp.zeros(n, dtype=bool), d))
+    _, _, d = jax.lax.while_loop(cond, body, (0, jnp.ones(n, dtype=p.dtype), d))
     return d, max_feasible_step(p, tri, d)
 
 
@@ -78,7 +100,7 @@ class FeasibleBacktracking(eqx.Module):
         returned when no step is accepted."""
         p, tri = mesh.points, mesh.triangles
         # One vertex heading into a degenerate triangle must not stall all the others:
-        # vertices of triangles that would block a step of 1/2 wait this iteration.
+        # vertices of triangles that would block a step of 1/2 are slowed, or wait.
         d, amax = hold_blocking(p, tri, d, self.safety, 0.5)
         alpha = jnp.minimum(1.0, self.safety * amax)
         # rounding: equal energies are not an increase (1e-14 in float64; 32 ulps in

@@ -118,6 +118,34 @@ def test_every_method_from_adversarial_starts(start_kind, energy, method):
     _check_run(start, sol)
 
 
+def wedged_start(n: int = 1000, seed: int = 0) -> dm.Mesh:
+    """Issue 12's start (4 sqrt(n) boundary points, uniform interior) with two interior
+    vertices 0.01 and 0.1 spacings below the top side, whose steps into the mesh cross
+    each other: the configuration that uniform random points produced at N = 1e6, where
+    CVT Lloyd and L-BFGS held both at every iteration and ended at 0.64 degrees."""
+    k = int(round(4 * np.sqrt(n))) // 4
+    t = np.linspace(0, 1, k, endpoint=False)
+    z, o = 0 * t, 1 + 0 * t
+    b = np.concatenate([np.stack(c, 1) for c in ((t, z), (o, t), (1 - t, o), (z, 1 - t))])
+    inner = np.random.default_rng(seed).random((n - len(b), 2)) * 0.96 + 0.02
+    s, x0 = 1.0 / k, t[k // 4]
+    inner[0] = [x0 + 0.905 * s, 1 - 0.0101 * s]
+    inner[1] = [x0 + 0.729 * s, 1 - 0.101 * s]
+    pts = np.concatenate([b, inner])
+    return dm.Mesh.from_arrays(pts, scipy.spatial.Delaunay(pts).simplices, domain=SQ)
+
+
+@pytest.mark.parametrize(
+    "method", ["cvt-lloyd", pytest.param("lbfgs", marks=pytest.mark.slow)]
+)  # one search (FeasibleBacktracking) serves both: CI runs Lloyd
+def test_vertices_wedged_under_a_side_are_slowed_not_held_forever(method):
+    start = wedged_start()
+    assert np.asarray(dm.angles(start, degrees=True)).min() < 1.0
+    sol = dm.optimize(start, "cvt", method, domain=SQ, max_steps=100)
+    # measured before hold_blocking slowed blocked vertices: 0.64 / 173.3 degrees
+    _check_run(start, sol)
+
+
 def test_trace_targets_against_independent_quadrature():
     """The 1-D model's targets against scipy: on each side, the k sliding vertices split
     the integral of rho^(1/4) along it into k + 1 equal parts (quad + brentq)."""
