@@ -167,7 +167,7 @@ class Optimizer(eqx.Module):
         """Move the sliding vertices towards their trace targets (`trace_targets`) as far
         as every triangle stays valid, flip, and restart the method there: `(carry,
         n_flips)`. Sliding vertices of a triangle that would invert before the target
-        wait (the method moves the interior vertex in the way); nothing happens (and
+        are slowed or wait (the method moves the interior vertex in the way); nothing happens (and
         the method's memory is kept) when no vertex can move."""
         mesh = c.mesh
         p, tri = mesh.points, mesh.triangles
@@ -181,14 +181,17 @@ class Optimizer(eqx.Module):
         limit = _PLACE_REACH * local_spacing(mesh, longest=True)
         reach = dn <= limit
         d = d * jnp.minimum(1.0, limit / jnp.where(dn > 0, dn, 1.0))[:, None]
+        wanted = d
         d, amax = hold_blocking(p, tri, d, _PLACE_SAFETY, 1.0)
         alpha = jnp.minimum(1.0, _PLACE_SAFETY * amax)
+        # slowed vertices (`hold_blocking`) take their slowed step, not the target
+        whole = jnp.all(d == wanted, axis=-1, keepdims=True)
         tol = 1e-10 * jnp.sqrt(jnp.asarray(self.problem.scale, p.dtype))
         movable = alpha * jnp.max(jnp.abs(d)) > tol
 
         def place(c):
             # a full step lands exactly on the target (on the segment line)
-            full = (alpha >= 1.0) & reach[:, None] & (jnp.abs(d) > 0)
+            full = (alpha >= 1.0) & reach[:, None] & whole & (jnp.abs(d) > 0)
             q = jnp.where(full, c.targets, p + alpha * d)
             m, n_flips = self.problem.flip_if_due(mesh.with_points(q), c.k)
             evaluation = self.problem.evaluate(m, with_update=self.method.needs_update)
