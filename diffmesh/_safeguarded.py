@@ -20,9 +20,8 @@ the two things that failed:
   step after a memory reset, is (nearly) the fixed point's;
 - the line search is the fixed points' `FeasibleBacktracking`: a step is cut to keep
   every triangle valid, vertices whose triangles would block half a step are slowed or
-  wait (a local
-  cut, not a global one), and the step is halved until the energy of the flipped mesh
-  does not increase. When the quasi-Newton direction is rejected the fixed-point
+  wait (a local cut, not a global one), and the step is halved until the energy of the
+  flipped mesh does not increase. When the quasi-Newton direction is rejected the fixed-point
   direction is tried in the same iteration and the memory is cleared.
 
 Curvature pairs $(s, y)$ are the constrained moves and gradient changes actually made;

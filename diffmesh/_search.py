@@ -41,25 +41,26 @@ def hold_blocking(p, tri, d, safety, fraction, max_rounds: int = 16, scale_round
         return safety * feasible_steps(p, tri, dw)
 
     def cond(c):
-        it, _, dw = c
-        return (it < max_rounds) & jnp.any(step_of(dw) < fraction)
+        it, _, _, a = c
+        return (it < max_rounds) & jnp.any(a < fraction)
 
     def body(c):
-        it, scale, dw = c
-        a = step_of(dw)
+        it, scale, _, a = c
         blocks = a < fraction
         # a triangle slowed by c alone blocks at a / c: c = a / (2 fraction); zero
-        # (held) once the rounds of slowing are spent
+        # (held) once the rounds of slowing are spent. Rows of triangles that do not
+        # block point at index n and are dropped.
         factor = jnp.where(it < scale_rounds, jnp.clip(a / (2.0 * fraction), 0.0, 1.0), 0.0)
-        factor = jnp.where(blocks, factor, 1.0)
         hit = jnp.where(blocks[:, None], tri, n)
         per_vertex = (
             jnp.ones(n, dtype=p.dtype).at[hit.reshape(-1)].min(jnp.repeat(factor, 3), mode="drop")
         )
         scale = scale * per_vertex
-        return it + 1, scale, scale[:, None] * d
+        dw = scale[:, None] * d
+        return it + 1, scale, dw, step_of(dw)  # the steps the next test reads
 
-    _, _, d = jax.lax.while_loop(cond, body, (0, jnp.ones(n, dtype=p.dtype), d))
+    init = (0, jnp.ones(n, dtype=p.dtype), d, step_of(d))
+    _, _, d, _ = jax.lax.while_loop(cond, body, init)
     return d, max_feasible_step(p, tri, d)
 
 

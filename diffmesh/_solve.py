@@ -167,8 +167,8 @@ class Optimizer(eqx.Module):
         """Move the sliding vertices towards their trace targets (`trace_targets`) as far
         as every triangle stays valid, flip, and restart the method there: `(carry,
         n_flips)`. Sliding vertices of a triangle that would invert before the target
-        are slowed or wait (the method moves the interior vertex in the way); nothing happens (and
-        the method's memory is kept) when no vertex can move."""
+        are slowed or wait (the method moves the interior vertex in the way); nothing
+        happens (and the method's memory is kept) when no vertex can move."""
         mesh = c.mesh
         p, tri = mesh.points, mesh.triangles
         sliding = (mesh.vertex_kind == VertexKind.SLIDING)[:, None]

@@ -124,11 +124,9 @@ def wedged_start(n: int = 1000, seed: int = 0) -> dm.Mesh:
     each other: the configuration that uniform random points produced at N = 1e6, where
     CVT Lloyd and L-BFGS held both at every iteration and ended at 0.64 degrees."""
     k = int(round(4 * np.sqrt(n))) // 4
-    t = np.linspace(0, 1, k, endpoint=False)
-    z, o = 0 * t, 1 + 0 * t
-    b = np.concatenate([np.stack(c, 1) for c in ((t, z), (o, t), (1 - t, o), (z, 1 - t))])
+    b = _sides(k)
     inner = np.random.default_rng(seed).random((n - len(b), 2)) * 0.96 + 0.02
-    s, x0 = 1.0 / k, t[k // 4]
+    s, x0 = 1.0 / k, b[k // 4, 0]  # a vertex of the bottom side; its x is on the top too
     inner[0] = [x0 + 0.905 * s, 1 - 0.0101 * s]
     inner[1] = [x0 + 0.729 * s, 1 - 0.101 * s]
     pts = np.concatenate([b, inner])
