@@ -57,15 +57,17 @@ class MeshConfig:
     """The initial mesh: about `n` vertices, generator `kind`, random `seed`.
 
     `kind=multilevel` runs `dm.generate_mesh` instead of one optimisation: a random start
-    of about `n / 4^L` vertices (at least `coarse`) optimised for `solver.max_steps`
-    iterations, then L times a 1:4 split and `level_steps` iterations (`solver.method`
-    and the solver options on every level)."""
+    of about `n / 4^S` vertices (at least `coarse`) optimised for `solver.max_steps`
+    iterations, then S 1:4 splits in all, with `level_steps` iterations after every
+    `max_splits` of them at most and at the end (`solver.method` and the solver options
+    on every level)."""
 
     n: int = 2000
     kind: str = "random"
     seed: int = 0
     coarse: int = 1500
-    level_steps: int = 30
+    level_steps: int = 60
+    max_splits: int = 3
 
 
 @dataclass
@@ -491,6 +493,7 @@ def validate_config(cfg: DictConfig) -> None:
     positive("mesh.seed", 0)
     positive("mesh.coarse")
     positive("mesh.level_steps")
+    positive("mesh.max_splits")
     if cfg.mesh.kind == "multilevel":
         for key in ("output.checkpoint_every", "output.resume"):
             if OmegaConf.select(cfg, key):

@@ -166,13 +166,16 @@ def loop_metrics(
     return min_angle, n_inverted, jnp.sqrt(jnp.max(jnp.where(pad, 0.0, rel2)))
 
 
-def compact_indices(mask: Bool[Array, " n"], size: int, block: int = 32):
-    """Indices of the first `size` true entries of `mask`, in order, by a cumulative sum
-    over blocks of `block` entries and a short one inside each selected block.
+def compact_indices(mask: Bool[Array, " n"], size: int, block: int = 32, offset=0):
+    """Indices of the first `size` true entries of `mask` after the first `offset` ones,
+    in order, by a cumulative sum over blocks of `block` entries and a short one inside
+    each selected block.
 
     `jnp.cumsum` over the whole mask is the obvious way and was the cost: XLA lowers it
     to a scan of $\\log_2 n$ full passes (4 ms for $n = 6 \\cdot 10^5$ on the development
-    machine; `jnp.nonzero(size=...)` is slower still).
+    machine; `jnp.nonzero(size=...)` is slower still). The block search costs
+    $O(n / \\text{block} \\cdot \\text{size})$, so large counts are taken in chunks of
+    `size` by `offset` (which may be traced).
 
     **Returns:** `(indices, valid, count)`: `(size,)` indices (`n` where `valid` is false)
     and the total number of true entries.
@@ -182,7 +185,7 @@ def compact_indices(mask: Bool[Array, " n"], size: int, block: int = 32):
     m = jnp.pad(mask, (0, nb * block - n)).reshape(nb, block)
     csum = jnp.cumsum(jnp.sum(m, axis=1, dtype=jnp.int32))
     count = csum[-1]
-    k = jnp.arange(1, size + 1, dtype=jnp.int32)
+    k = jnp.arange(1, size + 1, dtype=jnp.int32) + jnp.asarray(offset, jnp.int32)
     b = jnp.minimum(jnp.searchsorted(csum, k, side="left", method="scan"), nb - 1)
     before = jnp.where(b > 0, csum[jnp.maximum(b - 1, 0)], 0)
     within = jnp.cumsum(m[b].astype(jnp.int32), axis=1)  # (size, block)

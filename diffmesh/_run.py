@@ -322,6 +322,7 @@ def _generate(cfg, kwargs, stop):
         method=s.method,
         coarse_steps=int(s.max_steps),
         level_steps=int(cfg.mesh.level_steps),
+        max_splits=int(cfg.mesh.max_splits),
         stop=asked,
         **extra,
         **given,

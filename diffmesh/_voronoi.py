@@ -445,27 +445,38 @@ def fan_moments(
         K = default_clip_capacity(T) if capacity is None else min(int(capacity), T)
         n_clipped = jnp.sum(outside, dtype=jnp.int32)
 
-        def clipped(size):
-            # rematerialised under reverse-mode autodiff: a `lax.cond`'s linearisation
-            # keeps (zero-filled) residuals of the branch not taken, and those of the
-            # clipping are many arrays of the buffer's size
-            @jax.checkpoint
-            def f(out):
-                return _clipped_moments(
-                    xs, ys, ccx, ccy, outside, triangles, regions, rho, quad_degree, size, out
-                )
+        # about 0.35 sqrt(T) triangles are clipped in a uniform mesh of a square: chunks
+        # of sqrt(T) (one serves nearly every call) up to the capacity, one compiled
+        # body. A second buffer of the full capacity behind a `lax.cond` doubled the
+        # clipping's compile time (1.2 s more per copy at T = 4e4). Below SMALL_MESH
+        # triangles one buffer of the capacity
+        size = K if T <= SMALL_MESH else min(K, max(64, int(np.ceil(np.sqrt(T)))))
+        n_chunks = -(-K // size)
 
-            return f
+        # rematerialised under reverse-mode autodiff: a `lax.cond`'s linearisation keeps
+        # (zero-filled) residuals of the branch not taken, and those of the clipping are
+        # many arrays of the buffer's size
+        @jax.checkpoint
+        def chunk(offset):
+            idx, used, _ = compact_indices(outside, size, offset=offset)
+            return _clipped_moments(
+                xs, ys, ccx, ccy, idx, used, triangles, regions, rho, quad_degree
+            )
 
-        # about 0.35 sqrt(T) triangles are clipped in a uniform mesh of a square: a
-        # buffer of sqrt(T) serves nearly every call, the full capacity the others. Below
-        # SMALL_MESH triangles one buffer: the second branch doubled the compile time
-        # (seconds) to save milliseconds per call
-        small = min(K, max(64, int(np.ceil(np.sqrt(T)))))
-        if small < K and T > SMALL_MESH:
-            out = jax.lax.cond(n_clipped <= small, clipped(small), clipped(K), out)
+        if n_chunks == 1:
+            kv, owner = chunk(jnp.int32(0))
         else:
-            out = clipped(K)(out)
+
+            def body(_, j):
+                offset = j * size
+                skip = lambda offset: (  # noqa: E731
+                    jnp.zeros((3, size, 4), xs[0].dtype),
+                    jnp.zeros((3, size), triangles.dtype),
+                )
+                return None, jax.lax.cond(offset < jnp.minimum(n_clipped, K), chunk, skip, offset)
+
+            _, (kv, owner) = jax.lax.scan(body, None, jnp.arange(n_chunks, dtype=jnp.int32))
+        out = out.at[owner.reshape(-1)].add(kv.reshape(-1, 4))
     return out[:, 0], out[:, 1:3], out[:, 3], n_clipped
 
 
@@ -511,12 +522,15 @@ def _leaves_polygon(xs, ys, ccx, ccy, clip: PolygonClip):
     return flag
 
 
-def _clipped_moments(xs, ys, ccx, ccy, outside, triangles, regions, rho, quad_degree, size, out):
-    """`out` plus the fan moments of the (at most `size`) flagged triangles, their pieces
-    clipped to each convex region of `regions` `(R, n_edges, 2, 2)` and summed over the
-    regions (whose interiors are disjoint), then to the vertices."""
+def _clipped_moments(xs, ys, ccx, ccy, idx, used, triangles, regions, rho, quad_degree):
+    """The fan moments of the triangles `idx` (`used` marks the real entries; the others
+    add zeros), their pieces clipped to each convex region of `regions`
+    `(R, n_edges, 2, 2)` and summed over the regions (whose interiors are disjoint).
+
+    **Returns:** `(moments (3, size, 4), owner (3, size))`: per corner of each triangle,
+    the mass, first moments and second moment of its vertex's pieces, and that vertex.
+    """
     T = triangles.shape[0]
-    idx, used, _ = compact_indices(outside, size)  # idx T: unused slot
     safe = jnp.minimum(idx, T - 1)
     X = jnp.stack([x[safe] for x in xs])  # (3, size)
     Y = jnp.stack([y[safe] for y in ys])
@@ -557,5 +571,4 @@ def _clipped_moments(xs, ys, ccx, ccy, outside, triangles, regions, rho, quad_de
 
         kv, _ = jax.lax.scan(body, jnp.zeros(X.shape + (4,), X.dtype), regions)
     kv = jnp.where(used[None, :, None], kv, 0.0)
-    owner = triangles[safe].T  # (3, size)
-    return out.at[owner.reshape(-1)].add(kv.reshape(-1, 4))
+    return kv, triangles[safe].T

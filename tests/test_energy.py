@@ -419,6 +419,42 @@ def test_cvt_fan_clip_capacity():
     assert dm.CVTEnergy(domain=dm.unit_square()).for_mesh(mesh).algorithm == "fan"
 
 
+def test_cvt_fan_clips_in_chunks_when_many_circumcenters_leave_the_domain():
+    """Above SMALL_MESH triangles the fan clips in chunks of about sqrt(T); a start with
+    a row of vertices just inside every side has several chunks' worth of triangles
+    whose circumcenter is outside. Value and gradient equal the polygon algorithm's."""
+    from diffmesh._voronoi import SMALL_MESH
+
+    rng = np.random.default_rng(3)
+    k = 160  # boundary points per side
+    t = np.arange(k) / k
+    side = [np.c_[t, 0 * t], np.c_[1 + 0 * t, t], np.c_[1 - t, 1 + 0 * t], np.c_[0 * t, 1 - t]]
+    # a near row 0.2 spacings in, at positions the boundary does not share (flat triangles)
+    s = (np.arange(k - 1) + rng.uniform(0.3, 0.7, k - 1)) / k
+    d = 0.2 / k
+    near = [
+        np.c_[s, d + 0 * s],
+        np.c_[1 - d + 0 * s, s],
+        np.c_[s, 1 - d + 0 * s],
+        np.c_[d + 0 * s, s],
+    ]
+    inner = rng.uniform(2 * d, 1 - 2 * d, (4000, 2))
+    mesh = dm.delaunay(np.vstack(side + near + [inner]), domain=dm.unit_square())
+    T = mesh.n_triangles
+    fan = dm.CVTEnergy(domain=dm.unit_square(), algorithm="fan")
+    n_clipped = int(fan.clipped_count(mesh))
+    chunk = max(64, int(np.ceil(np.sqrt(T))))
+    assert T > SMALL_MESH and n_clipped > 2 * chunk
+    ref = dm.CVTEnergy(domain=dm.unit_square(), algorithm="polygon")
+    assert float(fan.value(mesh)) == pytest.approx(float(ref.value(mesh)), rel=1e-12)
+    g_fan = jax.grad(fan)(mesh.points, mesh)
+    g_ref = jax.grad(ref)(mesh.points, mesh)
+    assert rel_err(g_fan, g_ref) <= 1e-10
+    _, g, c = fan.value_grad_update(mesh)
+    _, mass, centroid, _ = ref.terms(mesh.points, mesh)
+    assert rel_err(c, centroid) <= 1e-10
+
+
 def test_cvt_default_just_works_for_free_sites_inside_the_domain():
     """Sites that do not reach the boundary (the classic CVT input): the default energy
     is finite and equals the polygon algorithm, where the fan alone gives NaN."""

@@ -115,6 +115,30 @@ def test_generate_mesh_bad_input():
         dm.generate_mesh(sq, 100, rho=lambda x: x[0] - 0.5)
     with pytest.raises(ValueError, match="`rho`.*not finite"):
         dm.generate_mesh(sq, 100, rho=lambda x: 1.0 / x[0])
+    for bad in (0, -2):  # (a float or bool fails the type check of the annotation first)
+        with pytest.raises(ValueError, match="`max_splits`"):
+            dm.generate_mesh(sq, 100, max_splits=bad)
+
+
+def test_splits_are_grouped_into_few_optimised_levels():
+    """`max_splits` bounds the 1:4 splits between two optimised levels; the groups cover
+    every split, the larger first."""
+    from diffmesh._generate import _levels, _split_groups
+
+    assert _split_groups(0, 3) == []
+    assert _split_groups(3, 3) == [3]
+    assert _split_groups(4, 3) == [2, 2]
+    assert _split_groups(5, 3) == [3, 2]
+    assert _split_groups(7, 3) == [3, 2, 2]
+    assert _split_groups(4, 1) == [1, 1, 1, 1]
+    for s in range(12):
+        for m in range(1, 5):
+            g = _split_groups(s, m)
+            assert sum(g) == s and all(1 <= k <= m for k in g) and g == sorted(g)[::-1]
+            assert len(g) == -(-s // m)
+    # from the default coarse size: one split to 1e4, three to 1e5 (one optimised level
+    # after the coarse one), four to 1e6 (two)
+    assert [_levels(n, 1500) for n in (10_000, 100_000, 10**6)] == [1, 3, 4]
 
 
 OTHER = [(d, s) for d in ("l_shape", "disk", "square_with_hole") for s in (1, 2)]
