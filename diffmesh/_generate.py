@@ -65,6 +65,10 @@ def split_uniform(mesh: Mesh, domain: Polygon | None = None) -> Mesh:
     )
 
 
+_SPLIT_FLIP_CAPACITY = 1024
+"""Flip buffer after a split (`flip_to_delaunay(capacity=...)`)."""
+
+
 def _counts_after(n: int, t: int, b: int, levels: int) -> int:
     """Vertex count after `levels` uniform splits of a mesh with `n` vertices, `t`
     triangles and `b` boundary edges: each split adds one vertex per edge,
@@ -221,7 +225,10 @@ def generate_mesh(
             mesh = sol.mesh
             for _ in range(groups[level - 1]):
                 mesh = split_uniform(mesh, domain)
-            mesh, _ = flip_to_delaunay(mesh)
+            # only the children of obtuse triangles can be illegal: the small buffer
+            # alone (one compiled pass, not two; measured at 1e5 on 60,253 illegal
+            # edges it also ran faster, 197 vs 262 ms)
+            mesh, _ = flip_to_delaunay(mesh, capacity=_SPLIT_FLIP_CAPACITY)
         steps = coarse_steps if level == 0 else level_steps
         if steps == 0:
             continue
