@@ -1,4 +1,5 @@
-"""Shared by the benchmark scripts: replace one marked section of benchmarks/README.md."""
+"""Shared by the benchmark scripts: replace one marked section of benchmarks/README.md, and
+merge new rows into a results file (`--append`)."""
 
 from __future__ import annotations
 
@@ -19,3 +20,19 @@ def replace_section(tag: str, body: str) -> None:
     head, rest = doc.split(begin, 1)
     _, tail = rest.split(end, 1)
     write_text_atomic(path, f"{head}{begin}\n{body}\n{end}{tail}")
+
+
+def merged(path: str, meta: dict, rows: list, key) -> dict:
+    """The results document of `rows` measured under `meta`, merged into the file at
+    `path` if it exists: its rows whose `key(row)` no new row has are kept, and `meta`
+    joins its list of runs."""
+    import json
+
+    if not os.path.exists(path):
+        return dict(meta=meta, rows=rows)
+    with open(path) as fh:
+        old = json.load(fh)
+    metas = old["meta"] if isinstance(old["meta"], list) else [old["meta"]]
+    new = {key(r) for r in rows}
+    kept = [r for r in old["rows"] if key(r) not in new]
+    return dict(meta=[*metas, meta], rows=kept + rows)

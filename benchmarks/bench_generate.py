@@ -71,10 +71,13 @@ def child(n, seed, how, cache):
 
 def table(doc: dict) -> str:
     """The README table of a results file (benchmarks/README.md, "generate" markers)."""
-    meta = doc["meta"]
+    metas = doc["meta"] if isinstance(doc["meta"], list) else [doc["meta"]]
     lines = [
         f"Measured {meta['date']}, {meta['cpus']} CPUs ({meta['machine']}), "
-        f"Python {meta['python']}; `{meta['command']}`.",
+        f"Python {meta['python']}; `{meta['command']}`."
+        for meta in metas
+    ]
+    lines += [
         "",
         "| method | n | seed | vertices | N·E_CVT | N_T·Q_ODT | min / max angle | "
         "process s | of which compile s | cache |",
@@ -104,7 +107,14 @@ def main():
     ap.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--baseline", action="store_true", help="also one-level Lloyd (cold)")
+    ap.add_argument("--no-warm", action="store_true", help="only the cold runs")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    ap.add_argument(
+        "--append",
+        action="store_true",
+        help="add the rows to the results file (a row of the same method, n, seed and "
+        "cache is replaced) and its command to the file's list",
+    )
     args = ap.parse_args()
     out = os.path.join(args.out, "generate.json")
     if args.table:
@@ -116,6 +126,8 @@ def main():
         for seed in args.seeds:
             rows.append(dict(child(n, seed, "generate", "-"), cache="off (cold)"))
             print(json.dumps(rows[-1]), flush=True)
+            if args.no_warm:
+                continue
             with tempfile.TemporaryDirectory() as cache:
                 child(n, seed, "generate", cache)  # fills the cache
                 rows.append(dict(child(n, seed, "generate", cache), cache="warm"))
@@ -129,12 +141,16 @@ def main():
         cpus=os.cpu_count(),
         python=platform.python_version(),
         date=time.strftime("%Y-%m-%d"),
-        command=" ".join(sys.argv),
+        command=" ".join(["benchmarks/bench_generate.py", *sys.argv[1:]]),
     )
     os.makedirs(args.out, exist_ok=True)
     from diffmesh.io import write_text_atomic
 
     doc = dict(meta=meta, rows=rows)
+    if args.append:
+        from _readme import merged
+
+        doc = merged(out, meta, rows, lambda r: (r["how"], r["n"], r["seed"], r["cache"]))
     write_text_atomic(out, json.dumps(doc, indent=1))
     write_readme(doc)
 

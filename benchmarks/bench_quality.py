@@ -208,13 +208,10 @@ def main():
     from diffmesh.io import write_text_atomic
 
     doc = dict(meta=meta, rows=rows)
-    if args.append and os.path.exists(out):
-        with open(out) as fh:
-            old = json.load(fh)
-        new = {(r["variant"], r["n"], r["seed"]) for r in rows}
-        kept = [r for r in old["rows"] if (r["variant"], r["n"], r["seed"]) not in new]
-        metas = old["meta"] if isinstance(old["meta"], list) else [old["meta"]]
-        doc = dict(meta=[*metas, meta], rows=kept + rows)
+    if args.append:
+        from _readme import merged
+
+        doc = merged(out, meta, rows, lambda r: (r["variant"], r["n"], r["seed"]))
     write_text_atomic(out, json.dumps(doc, indent=1))
     write_readme(doc)
 

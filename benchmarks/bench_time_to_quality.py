@@ -382,17 +382,10 @@ def main():
         command=" ".join(["benchmarks/bench_time_to_quality.py", *sys.argv[1:]]),
     )
     doc = dict(meta=meta, rows=rows)
-    if args.append and os.path.exists(out):
-        with open(out) as fh:
-            old = json.load(fh)
-        metas = old["meta"] if isinstance(old["meta"], list) else [old["meta"]]
+    if args.append:
+        from _readme import merged
 
-        def key(r):
-            return (r["n"], r["seed"], r["peer"], r["method"])
-
-        new = {key(r) for r in rows}
-        kept = [r for r in old["rows"] if key(r) not in new]
-        doc = dict(meta=[*metas, meta], rows=kept + rows)
+        doc = merged(out, meta, rows, lambda r: (r["n"], r["seed"], r["peer"], r["method"]))
     write_text_atomic(out, json.dumps(doc, indent=1))
     os.remove(partial)
     if os.path.abspath(args.out) == os.path.abspath(
