@@ -24,8 +24,8 @@ def replace_section(tag: str, body: str) -> None:
 
 def merged(path: str, meta: dict, rows: list, key) -> dict:
     """The results document of `rows` measured under `meta`, merged into the file at
-    `path` if it exists: its rows whose `key(row)` no new row has are kept, and `meta`
-    joins its list of runs."""
+    `path` if it exists: its rows whose `key(row)` no new row has are kept, all rows
+    ordered by their `n`, and `meta` joins its list of runs."""
     import json
 
     if not os.path.exists(path):
@@ -35,4 +35,6 @@ def merged(path: str, meta: dict, rows: list, key) -> dict:
     metas = old["meta"] if isinstance(old["meta"], list) else [old["meta"]]
     new = {key(r) for r in rows}
     kept = [r for r in old["rows"] if key(r) not in new]
-    return dict(meta=[*metas, meta], rows=kept + rows)
+    # by size (stable: each run's order within a size stays)
+    both = sorted(kept + rows, key=lambda r: r.get("n", 0))
+    return dict(meta=[*metas, meta], rows=both)

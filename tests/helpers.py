@@ -13,6 +13,7 @@ import itertools
 from fractions import Fraction
 
 import numpy as np
+import pytest
 
 import diffmesh as dm
 
@@ -319,3 +320,53 @@ def clipped_voronoi_moments(sites, vertices):
         centroid[i] = p[i] + np.array([mx, my]) / area
         second[i] = ixx + iyy
     return mass, centroid, second
+
+
+# --------------------------------------------------------------------------------------
+# Generated meshes (tests/test_generate.py, tests/test_cli.py)
+# --------------------------------------------------------------------------------------
+
+HEX_CVT = 5 / (18 * np.sqrt(3))  # 0.16038
+
+
+def mesh_angles(mesh):
+    """`(T, 3)` interior angles in degrees, corner by corner (NumPy, by `arctan2`)."""
+    p = np.asarray(mesh.points)
+    t = np.asarray(mesh.triangles)
+    out = []
+    for k in range(3):
+        a, b, c = p[t[:, k]], p[t[:, (k + 1) % 3]], p[t[:, (k + 2) % 3]]
+        u, v = b - a, c - a
+        out.append(
+            np.degrees(
+                np.arctan2(np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]), np.sum(u * v, axis=1))
+            )
+        )
+    return np.stack(out, axis=1)
+
+
+GENERATE_CI = dict(n=2500, coarse=500, coarse_steps=150, level_steps=20, seed=4)
+"""The `generate_mesh` call of CI: tests/test_cli.py::test_multilevel_run_is_generate_mesh
+runs it through `diffmesh run mesh=multilevel` and `check_generated` on it (one
+computation for both; it compiles a loop per level, about 30 s)."""
+
+
+def check_generated(sol, n, domain):
+    """The count, validity and quality `generate_mesh` claims, on the unit square."""
+    m = sol.mesh
+    assert abs(m.n_points - n) <= 0.02 * n
+    assert [lv["n_points"] for lv in sol.levels][-1] == m.n_points
+    assert len(sol.levels) == 2
+    assert (exact_orientations(np.asarray(m.points), m.triangles) > 0).all()
+    assert int(dm.count_illegal(m)) == 0
+    ang = mesh_angles(m)
+    assert ang.min() >= 30.0 and ang.max() <= 120.0
+    ne = m.n_points * float(dm.CVTEnergy(domain=domain)(m.points, m))
+    # measured 0.1692 here (seed 4); the boundary layer keeps small meshes above the hexagonal
+    # bound, which no mesh beats
+    assert HEX_CVT < ne < 0.172
+    corners = np.asarray(domain.vertices)
+    for c in corners:
+        assert np.min(np.linalg.norm(np.asarray(m.points) - c, axis=1)) == 0.0
+    assert sol.quality["met"] and sol.quality["reason"] is None
+    assert sol.quality["min_angle_deg"] == pytest.approx(ang.min(), abs=1e-9)

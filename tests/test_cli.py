@@ -9,7 +9,7 @@ from pathlib import Path
 import matplotlib.image
 import numpy as np
 import pytest
-from test_generate import GENERATE_CI, check_generated
+from helpers import GENERATE_CI, check_generated
 
 import diffmesh as dm
 from diffmesh._cli import main
@@ -100,7 +100,7 @@ def test_run_writes_every_file_and_metrics_agree_with_the_mesh(tmp_path, capsys)
 
 
 def test_multilevel_run_is_generate_mesh(tmp_path, capsys):
-    """`mesh.kind=multilevel` runs `dm.generate_mesh` (test_generate.GENERATE_CI, whose
+    """`mesh.kind=multilevel` runs `dm.generate_mesh` (helpers.GENERATE_CI, whose
     count, validity and quality are checked here for CI): the same mesh,
     its levels in metrics.json and the summary, the coarse start as initial.vtu; a stop
     between levels ends the run after the coarse one; checkpoints are refused."""

@@ -9,27 +9,14 @@ the domain's own area and boundary, and the independent hexagonal bounds on the 
 
 import numpy as np
 import pytest
-from helpers import exact_orientations
+from helpers import (
+    GENERATE_CI,
+    check_generated,
+    exact_orientations,
+    mesh_angles,
+)
 
 import diffmesh as dm
-
-
-HEX_CVT = 5 / (18 * np.sqrt(3))  # 0.16038
-
-
-def _angles(mesh):
-    p = np.asarray(mesh.points)
-    t = np.asarray(mesh.triangles)
-    out = []
-    for k in range(3):
-        a, b, c = p[t[:, k]], p[t[:, (k + 1) % 3]], p[t[:, (k + 2) % 3]]
-        u, v = b - a, c - a
-        out.append(
-            np.degrees(
-                np.arctan2(np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]), np.sum(u * v, axis=1))
-            )
-        )
-    return np.stack(out, axis=1)
 
 
 @pytest.mark.parametrize(
@@ -47,37 +34,10 @@ def test_split_uniform_is_a_valid_nested_refinement(domain):
     assert area(fine) == pytest.approx(domain.area, rel=1e-12)
     # old vertices keep their place and number; children are similar to the parent
     assert np.array_equal(np.asarray(fine.points)[:n], np.asarray(mesh.points))
-    parent = np.sort(_angles(mesh), axis=1)
-    child = np.sort(_angles(fine)[:t], axis=1)  # first children: (a, m_ab, m_ca)
+    parent = np.sort(mesh_angles(mesh), axis=1)
+    child = np.sort(mesh_angles(fine)[:t], axis=1)  # first children: (a, m_ab, m_ca)
     assert np.allclose(child, parent, atol=1e-9)
     assert dm.check_mesh(fine) == []
-
-
-GENERATE_CI = dict(n=2500, coarse=500, coarse_steps=150, level_steps=20, seed=4)
-"""The `generate_mesh` call of CI: tests/test_cli.py::test_multilevel_run_is_generate_mesh
-runs it through `diffmesh run mesh=multilevel` and `check_generated` on it (one
-computation for both; it compiles a loop per level, about 30 s)."""
-
-
-def check_generated(sol, n, domain):
-    """The count, validity and quality `generate_mesh` claims, on the unit square."""
-    m = sol.mesh
-    assert abs(m.n_points - n) <= 0.02 * n
-    assert [lv["n_points"] for lv in sol.levels][-1] == m.n_points
-    assert len(sol.levels) == 2
-    assert (exact_orientations(np.asarray(m.points), m.triangles) > 0).all()
-    assert int(dm.count_illegal(m)) == 0
-    ang = _angles(m)
-    assert ang.min() >= 30.0 and ang.max() <= 120.0
-    ne = m.n_points * float(dm.CVTEnergy(domain=domain)(m.points, m))
-    # measured 0.1692 here (seed 4); the boundary layer keeps small meshes above the hexagonal
-    # bound, which no mesh beats
-    assert HEX_CVT < ne < 0.172
-    corners = np.asarray(domain.vertices)
-    for c in corners:
-        assert np.min(np.linalg.norm(np.asarray(m.points) - c, axis=1)) == 0.0
-    assert sol.quality["met"] and sol.quality["reason"] is None
-    assert sol.quality["min_angle_deg"] == pytest.approx(ang.min(), abs=1e-9)
 
 
 def test_a_target_no_mesh_can_meet_is_reported_not_chased():
@@ -152,4 +112,4 @@ def test_generate_mesh_other_domains(domain, seed):
     m = sol.mesh
     assert abs(m.n_points - 6000) <= 0.02 * 6000
     assert (exact_orientations(np.asarray(m.points), m.triangles) > 0).all()
-    assert _angles(m).min() >= 25.0
+    assert mesh_angles(m).min() >= 25.0
