@@ -101,7 +101,10 @@ def delaunay(
         centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
         scale = np.max(np.ptp(pts, axis=0))
         local = (pts - centre) / scale
-        heights = np.asarray(u(local), dtype=np.float64)
+        if isinstance(u, SquaredNorm):  # on the host: u(local) is device dispatches
+            heights = np.einsum("ni,ni->n", local, local).astype(np.float64)
+        else:
+            heights = np.asarray(u(local), dtype=np.float64)
     else:
         local = pts.astype(np.float64)
         heights = np.asarray(u(pts), dtype=np.float64)

@@ -363,7 +363,11 @@ class CVTEnergy(AbstractEnergy):
         where its moments are exact for the mesh, else `"polygon"`."""
         if self.algorithm != "auto" or _traced(mesh):
             return self  # traced: "auto" stays a lax.cond between the two algorithms
-        fan = self._fan_only or bool(self._fan_ok(mesh.points, mesh, self.clipped_count(mesh)))
+        if self._fan_only:
+            fan = True
+        else:
+            _, n_clipped, covers = jax.device_get(self._fan_facts(mesh))
+            fan = bool(covers) and int(n_clipped) <= self._capacity(mesh)
         # a static field, so not reachable by `eqx.tree_at`: set it on a copy
         out = copy.copy(self)
         object.__setattr__(out, "algorithm", "fan" if fan else "polygon")
@@ -478,10 +482,9 @@ class CVTEnergy(AbstractEnergy):
             return
         if self.edges is None or self.algorithm == "polygon":
             return
-        covered = float(self._covered_area(mesh.points, mesh))
-        n_clipped = int(self.clipped_count(mesh))
+        covered, n_clipped, covers = jax.device_get(self._fan_facts(mesh))
+        covered, n_clipped, covers = float(covered), int(n_clipped), bool(covers)
         cap = self._capacity(mesh)
-        covers = bool(self._covers(covered, mesh.points.dtype, mesh))
         if self.algorithm == "auto":
             if covers and n_clipped <= cap:
                 return
@@ -514,6 +517,17 @@ class CVTEnergy(AbstractEnergy):
         if self._region is None:
             return jnp.int32(0)
         return cvt_fan_terms(mesh.points, mesh, self.rho, self._region, self.quad_degree, None)[0]
+
+    @energy_entry_point
+    def _fan_facts(self, mesh: Mesh):
+        """`(covered area, clipped count, covers)` for the host checks, in one compiled
+        program (evaluated op by op they were some 40 dispatches and small compilations
+        per mesh size)."""
+        covered = self._covered_area(mesh.points, mesh)
+        n_clipped = cvt_fan_terms(
+            mesh.points, mesh, self.rho, self._region, self.quad_degree, None
+        )[0]
+        return covered, n_clipped, self._covers(covered, mesh.points.dtype, mesh)
 
     def _capacity(self, mesh: Mesh) -> int:
         if self.clip_capacity is None:
