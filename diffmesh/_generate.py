@@ -142,10 +142,10 @@ def generate_mesh(
 
     Optimise a random start of about $n / 4^S$ vertices (at least `coarse`), then split
     every triangle into four (`split_uniform`) $S$ times in all, optimising after every
-    `max_splits` splits at most (each optimised level is one more compilation: at n = 1e5
-    the compile time, about 9 s per level, was most of the run) and at the end, each
-    time after flipping to Delaunay. The final count is within 1% of `n` (exactly predictable from the start, whose
-    size is chosen for it). ``000_6d9cd82716772d5f.txt`` "Centroidal Voronoi
+    `max_splits` splits at most (each optimised level is one more compilation: at
+    n = 1e5 the compile time, about 9 s per level, was most of the run) and at the end,
+    each time after flipping to Delaunay. The final count is within 1% of `n` (exactly
+    predictable from the start, whose size is chosen for it). ``000_6d9cd82716772d5f.txt`` "Centroidal Voronoi
     tessellation" (Lloyd) and "Optimal Delaunay triangulation" for the energies.
 
     **Arguments:**
@@ -222,7 +222,10 @@ def generate_mesh(
         if level > 0 and sol is not None and stop is not None and stop():
             break
         if level > 0:
-            mesh = sol.mesh
+            # from the last optimised mesh, or the last split one if that level ran no
+            # steps (level_steps=0)
+            if sol is not None and sol.mesh.n_points == mesh.n_points:
+                mesh = sol.mesh
             for _ in range(groups[level - 1]):
                 mesh = split_uniform(mesh, domain)
             # only the children of obtuse triangles can be illegal: the small buffer

@@ -80,6 +80,24 @@ def test_generate_mesh_bad_input():
             dm.generate_mesh(sq, 100, max_splits=bad)
 
 
+def test_unoptimised_levels_still_split_the_last_mesh():
+    """`level_steps=0` with two groups of splits: the second group splits the first
+    group's mesh (not the coarse one again), so the count is the predicted one."""
+    from diffmesh._generate import _coarse_start, _counts_after, _levels
+
+    sq = dm.unit_square()
+    n, coarse = 2500, 150
+    splits = _levels(n, coarse)
+    assert splits == 2
+    start, predicted = _coarse_start(sq, n, splits, 0)
+    sol = dm.generate_mesh(sq, n, coarse=coarse, coarse_steps=1, level_steps=0, max_splits=1)
+    assert len(sol.levels) == 1  # the coarse level only
+    assert sol.mesh.n_points == predicted
+    b = len(start.boundary_edges())
+    assert predicted == _counts_after(start.n_points, start.n_triangles, b, 2)
+    assert dm.check_mesh(sol.mesh) == []
+
+
 def test_splits_are_grouped_into_few_optimised_levels():
     """`max_splits` bounds the 1:4 splits between two optimised levels; the groups cover
     every split, the larger first."""
