@@ -54,7 +54,7 @@ def project_points(mesh: Mesh, y, p0, *, fix_boundary: bool = False):
 
 
 def max_feasible_step(points, triangles, d) -> Float[Array, ""]:
-    """Largest $\alpha$ keeping every triangle positively oriented (see
+    """Largest $\\alpha$ keeping every triangle positively oriented (see
     `feasible_steps`)."""
     return jnp.min(feasible_steps(points, triangles, d))
 

@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import time
 
+import jax.numpy as jnp
 import numpy as np
 
-from ._density import as_density, check_density
+from ._density import Uniform, as_density, check_density
 from ._domain import Polygon
 from ._flip import flip_to_delaunay
 from ._initial import initial_mesh
@@ -97,21 +98,39 @@ def _split_groups(splits: int, max_splits: int) -> list[int]:
     return [base + 1] * extra + [base] * (n_groups - extra)
 
 
-def coarse_start(domain, n: int, *, seed: int = 0, coarse: int = 1500) -> Mesh:
-    """The random level-0 start `generate_mesh(domain, n, seed=seed, coarse=coarse)`
-    optimises first (what `diffmesh run` writes as `initial.vtu` for
+def coarse_start(domain, n: int, *, seed: int = 0, coarse: int = 1500, rho=None) -> Mesh:
+    """The random level-0 start `generate_mesh(domain, n, seed=seed, coarse=coarse,
+    rho=rho)` optimises first (what `diffmesh run` writes as `initial.vtu` for
     `mesh.kind=multilevel`)."""
-    return _coarse_start(domain, int(n), _levels(int(n), coarse), seed)[0]
+    return _coarse_start(domain, int(n), _levels(int(n), coarse), seed, rho)[0]
 
 
-def _coarse_start(domain, n, levels, seed):
+def _cvt_weight(rho):
+    """$\\rho^{1/2}$ on the host: the vertex density of a CVT for $\\rho$ in 2-D
+    (``000_6d9cd82716772d5f.txt`` "Centroidal Voronoi tessellation"; Gersho's
+    conjecture, $\\rho^{d/(d+2)}$), the coarse start's interior distribution. Lloyd
+    moves vertices locally, so a uniform start reaches the graded optimum slowly:
+    measured at n = 1e4 with $\\rho = 1 + 15x$ (seed 1), the vertices left of x = 0.5
+    over those right of it came out 0.928 from a uniform start, 0.622 from this one,
+    against 0.606 for $\\rho^{1/2}$. The start's boundary points are graded too
+    (`initial_mesh(weight=...)`): with the interior alone graded, the sides kept the
+    mean spacing and the sparse side's boundary triangles ended at 27.5 degrees (37.8
+    with both)."""
+    density = as_density(rho)
+    return lambda x: np.sqrt(np.maximum(np.asarray(density(jnp.asarray(x))), 0.0))
+
+
+def _coarse_start(domain, n, levels, seed, rho=None):
     """The level-0 start whose `levels` splits give about `n` vertices (a few secant
     steps on its size; the count after splitting is exact, so only the start's boundary
-    spacing makes it inexact)."""
+    spacing makes it inexact); interior points distributed as $\\rho^{1/2}$ when a
+    density is given (`_cvt_weight`)."""
+    uniform = rho is None or isinstance(as_density(rho), Uniform)
+    weight = None if uniform else _cvt_weight(rho)
     n0 = max(8, round(n / 4**levels))
     best = None
     for _ in range(4):
-        m0 = initial_mesh(domain, n0, seed=seed)
+        m0 = initial_mesh(domain, n0, seed=seed, weight=weight)
         b0 = len(m0.boundary_edges())
         final = _counts_after(m0.n_points, m0.n_triangles, b0, levels)
         if best is None or abs(final - n) < abs(best[1] - n):
@@ -171,10 +190,10 @@ def generate_mesh(
     - `options`: `SolverOptions` fields passed to every level's `optimize`. Unless
       `fix_boundary` is given, boundary vertices stay where the start put them (evenly
       spaced at the hexagonal spacing, the 1-D CVT of the boundary trace for uniform
-      $\rho$) and where the splits put them (midpoints: half the spacing). With a
+      $\\rho$) and where the splits put them (midpoints: half the spacing). With a
       density the coarse level lets them slide (the energy's default), so that the
-      boundary spacing follows $\rho$, and the finer levels keep them. Measured at
-      N = 1e4 with uniform $\rho$: a sliding coarse level leaves triangles of 23 degrees
+      boundary spacing follows $\\rho$, and the finer levels keep them. Measured at
+      N = 1e4 with uniform $\\rho$: a sliding coarse level leaves triangles of 23 degrees
       between two boundary vertices, which the splits copy (min angle 25.8 degrees);
       fixed, 37.5 degrees.
 
@@ -206,7 +225,7 @@ def generate_mesh(
         check_density(as_density(rho), np.asarray(probe.points), "rho")
     splits = _levels(int(n), coarse)
     groups = _split_groups(splits, max_splits)
-    mesh, _ = _coarse_start(domain, int(n), splits, seed)
+    mesh, _ = _coarse_start(domain, int(n), splits, seed, rho)
     if method is None:
         method = default_method(energy)
     kw = dict(rho=rho, domain=domain, **options)

@@ -18,8 +18,12 @@ def _spacing(domain: Polygon, n: int) -> float:
     return float(np.sqrt(2.0 * domain.area / (np.sqrt(3.0) * n)))
 
 
-def boundary_points(domain: Polygon, h: float) -> tuple[np.ndarray, np.ndarray]:
+def boundary_points(domain: Polygon, h: float, spacing=None) -> tuple[np.ndarray, np.ndarray]:
     """Points along every boundary loop at spacing about `h`, with the PSLG segments.
+
+    **Arguments:** `domain`; `h`: the spacing; `spacing`: instead, a host callable
+    `(k, 2) -> (k,)` of the local spacing (each edge gets the nearest integer to
+    $\\int ds / h(s)$ points, placed where that integral passes each integer).
 
     **Returns:** `(points, segments)`: `(m, 2)` coordinates (the domain vertices included)
     and `(m, 2)` index pairs joining consecutive points of each loop.
@@ -30,11 +34,27 @@ def boundary_points(domain: Polygon, h: float) -> tuple[np.ndarray, np.ndarray]:
         a = loop
         b = np.roll(loop, -1, axis=0)
         length = np.linalg.norm(b - a, axis=1)
-        k = np.maximum(1, np.round(length / h).astype(np.int64))
-        # vectorised: parameter t = i / k_e for i in [0, k_e) on each edge e
-        edge = np.repeat(np.arange(loop.shape[0]), k)
-        start = np.cumsum(np.r_[0, k[:-1]])
-        t = (np.arange(k.sum()) - start[edge]) / k[edge]
+        if spacing is None:
+            k = np.maximum(1, np.round(length / h).astype(np.int64))
+            # vectorised: parameter t = i / k_e for i in [0, k_e) on each edge e
+            edge = np.repeat(np.arange(loop.shape[0]), k)
+            start = np.cumsum(np.r_[0, k[:-1]])
+            t = (np.arange(k.sum()) - start[edge]) / k[edge]
+        else:
+            # (E, S) samples of 1 / h along each edge, their running integral (in
+            # points), and its inverse at 0, 1, ..., k_e - 1 (a loop over the domain's
+            # few edges)
+            s = np.linspace(0.0, 1.0, 129)
+            x = a[:, None, :] + s[None, :, None] * (b - a)[:, None, :]
+            inv = 1.0 / np.asarray(spacing(x.reshape(-1, 2)), dtype=np.float64)
+            g = inv.reshape(x.shape[:2]) * length[:, None]
+            step = 0.5 * (g[:, 1:] + g[:, :-1]) / (s.size - 1)
+            cum = np.concatenate([np.zeros((g.shape[0], 1)), np.cumsum(step, axis=1)], axis=1)
+            k = np.maximum(1, np.round(cum[:, -1]).astype(np.int64))
+            edge = np.repeat(np.arange(loop.shape[0]), k)
+            t = np.concatenate(
+                [np.interp(cum[e, -1] * np.arange(k[e]) / k[e], cum[e], s) for e in range(k.size)]
+            )
         p = a[edge] + t[:, None] * (b - a)[edge]
         m = p.shape[0]
         idx = offset + np.arange(m)
@@ -68,7 +88,25 @@ def _triangulate(domain: Polygon, vertices, segments, opts: str):
     return np.asarray(out["vertices"], dtype=np.float64), np.asarray(out["triangles"])
 
 
-def _interior_samples(domain, m, h, rng, kind):
+def _weighted_spacing(domain: Polygon, n: int, weight, rng):
+    """The local spacing of `n` vertices with density $c\\,w$
+    ($\\int_\\Omega c\\,w = n$, the integral by 16,384 uniform samples), as a host
+    callable: $n$ vertices of an equilateral mesh cover $n (\\sqrt3/2) h^2$."""
+    lo = domain.vertices.min(axis=0)
+    hi = domain.vertices.max(axis=0)
+    x = lo + (hi - lo) * rng.random((16384, 2))
+    inside = domain.contains(x)
+    w = np.asarray(weight(x[inside]), dtype=np.float64)
+    c = n / (domain.area * w.mean())
+
+    def spacing(y):
+        wy = np.maximum(np.asarray(weight(y), dtype=np.float64), 1e-300)
+        return np.sqrt(2.0 / (np.sqrt(3.0) * c * wy))
+
+    return spacing
+
+
+def _interior_samples(domain, m, h, rng, kind, weight=None):
     margin = 0.3 * h
     lo = domain.vertices.min(axis=0)
     hi = domain.vertices.max(axis=0)
@@ -77,8 +115,15 @@ def _interior_samples(domain, m, h, rng, kind):
         out = np.zeros((0, 2))
         while out.shape[0] < m:  # rejection rounds, each vectorised
             want = int(1.3 * (m - out.shape[0]) * box / domain.area) + 16
+            if weight is not None:
+                want *= 4
             x = lo + (hi - lo) * rng.random((want, 2))
-            out = np.concatenate([out, x[domain.contains(x, margin=margin)]])
+            x = x[domain.contains(x, margin=margin)]
+            if weight is not None and x.shape[0]:
+                # thinning: keep each with probability w / (the round's largest w)
+                w = np.asarray(weight(x), dtype=np.float64).reshape(-1)
+                x = x[rng.random(x.shape[0]) * w.max() < w]
+            out = np.concatenate([out, x])
         return out[:m]
     # jittered: a hexagonal lattice a little finer than h, jittered, then m of them kept.
     hh = h * 0.9
@@ -103,6 +148,7 @@ def initial_mesh(
     seed: int = 0,
     *,
     min_angle: float = 30.0,
+    weight=None,
 ) -> Mesh:
     """An initial triangulation of `domain` with about `n` vertices, boundary tagged.
 
@@ -119,6 +165,10 @@ def initial_mesh(
       - `"triangle"`: a quality mesh from Shewchuk's Triangle (minimum angle
         `min_angle`, maximum area tuned to reach `n`).
     - `seed`: random seed.
+    - `weight`: for `"random"`, a host callable `(k, 2) -> (k,)`, non-negative and
+      positive somewhere: the interior points are drawn with density proportional to it
+      (thinning of uniform samples by the largest weight of each round, so a weight
+      peaked more sharply than the samples resolve is followed approximately).
 
     **Returns:** a `Mesh` tagged against `domain`: corners fixed, other boundary vertices
     sliding along their domain segment.
@@ -129,6 +179,8 @@ def initial_mesh(
         raise ValueError(f"`kind` must be one of {_KINDS}, got {kind!r}.")
     if not isinstance(n, int | np.integer) or n < 3:
         raise ValueError(f"`n` must be an integer >= 3, got {n!r}.")
+    if weight is not None and kind != "random":
+        raise ValueError(f"`weight` is for kind='random', got kind={kind!r}.")
     rng = np.random.default_rng(seed)
     h = _spacing(domain, n)
     if kind == "triangle":
@@ -143,14 +195,15 @@ def initial_mesh(
                 break
             max_area *= ratio**1.1
         return Mesh.from_arrays(pts, tri, domain=domain)
-    bp, bs = boundary_points(domain, h)
+    spacing = None if weight is None else _weighted_spacing(domain, n, weight, rng)
+    bp, bs = boundary_points(domain, h, spacing=spacing)
     m = n - bp.shape[0]
     if m < 1:
         raise ValueError(
             f"`n` = {n} is too small for this domain: its boundary alone takes "
             f"{bp.shape[0]} vertices at the matching spacing."
         )
-    inner = _interior_samples(domain, m, h, rng, kind)
+    inner = _interior_samples(domain, m, h, rng, kind, weight)
     pts = np.concatenate([bp, inner])
     if domain.is_convex:
         return delaunay(pts, domain=domain)

@@ -171,12 +171,13 @@ def build_start(cfg: DictConfig):
     """
     domain = build_domain(cfg)
     n, seed = int(cfg.mesh.n), int(cfg.mesh.seed)
+    rho = build_density(cfg)
     if cfg.mesh.kind == "multilevel":
-        mesh = coarse_start(domain, n, seed=seed, coarse=int(cfg.mesh.coarse))
+        mesh = coarse_start(domain, n, seed=seed, coarse=int(cfg.mesh.coarse), rho=rho)
     else:
         mesh = initial_mesh(domain, n, kind=cfg.mesh.kind, seed=seed)
     kwargs = dict(
-        rho=build_density(cfg),
+        rho=rho,
         u=build_convex(cfg) if cfg.solver.energy == "odt" else None,
         domain=domain,
         options=solver_options(cfg),

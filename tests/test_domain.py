@@ -117,6 +117,43 @@ def test_initial_mesh_is_seeded():
     assert not np.array_equal(np.asarray(a.points), np.asarray(c.points))
 
 
+def test_boundary_points_with_a_constant_spacing_function_are_the_even_ones():
+    from diffmesh._initial import boundary_points
+
+    h = 0.037
+    for dom in (dm.unit_square(), dm.square_with_hole(), dm.disk(24, radius=2.0)):
+        even, seg = boundary_points(dom, h)
+        same, seg2 = boundary_points(dom, h, spacing=lambda x: np.full(len(x), h))
+        assert np.array_equal(seg, seg2)
+        assert np.allclose(same, even, rtol=0, atol=1e-12)
+
+
+def test_weighted_start_follows_the_weight_inside_and_on_the_boundary():
+    """`initial_mesh(weight=w)`: interior points with density proportional to w, and
+    boundary spacing proportional to w^(-1/2) (the spacing of that density). Oracles:
+    the integrals of w = 1 + 3x over the two halves, and of w^(1/2) along the sides."""
+    sq = dm.unit_square()
+    w = lambda x: 1.0 + 3.0 * np.asarray(x)[:, 0]  # noqa: E731
+    m = dm.initial_mesh(sq, 6000, seed=5, weight=w)
+    assert dm.check_mesh(m) == []
+    p = np.asarray(m.points)
+    inner = np.asarray(m.vertex_kind) == K.INTERIOR
+    left = (p[inner, 0] < 0.5).sum() / (p[inner, 0] >= 0.5).sum()
+    # int_0^.5 (1 + 3x) dx = 0.875, int_.5^1 = 1.625 (the 0.3 h margin changes it little)
+    assert left == pytest.approx(0.875 / 1.625, rel=0.06)
+    on = ~inner
+    x0 = (on & (p[:, 0] == 0.0) & (p[:, 1] > 0) & (p[:, 1] < 1)).sum()
+    x1 = (on & (p[:, 0] == 1.0) & (p[:, 1] > 0) & (p[:, 1] < 1)).sum()
+    assert x1 / x0 == pytest.approx(2.0, rel=0.06)  # w^(1/2) is 1 at x = 0 and 2 at x = 1
+    bottom = np.sort(p[on & (p[:, 1] == 0.0), 0])
+    gaps = np.diff(bottom)
+    # along y = 0 the spacing falls as (1 + 3x)^(-1/2), halving from one end to the other
+    scaled = gaps * np.sqrt(1.0 + 3.0 * 0.5 * (bottom[1:] + bottom[:-1]))
+    assert scaled.std() <= 0.02 * scaled.mean()
+    assert gaps[0] / gaps[-1] == pytest.approx(2.0, rel=0.1)
+    assert m.n_points == 6000
+
+
 def test_initial_mesh_bad_input():
     with pytest.raises(ValueError, match="kind"):
         dm.initial_mesh(dm.unit_square(), 100, kind="quadtree")
@@ -124,6 +161,8 @@ def test_initial_mesh_bad_input():
         dm.initial_mesh(dm.unit_square(), -5)
     with pytest.raises(ValueError, match="too small"):
         dm.initial_mesh(dm.unit_square(), 5)
+    with pytest.raises(ValueError, match="`weight`"):
+        dm.initial_mesh(dm.unit_square(), 100, kind="jittered", weight=lambda x: x[:, 0])
     # a ValueError from our check, or the TypeError of the runtime type checker
     with pytest.raises((ValueError, TypeError), match="domain"):
         dm.initial_mesh("square", 100)
