@@ -160,3 +160,26 @@ def test_public_namespace_has_no_kernels():
         assert name not in dir(dm) or name in dm._MOVED
         assert hasattr(dm.internal, name)
     assert jax.config.jax_enable_x64
+
+
+def test_no_docstring_holds_a_control_character():
+    """A `\\r`, `\\a`, `\\b`, `\\f` or `\\v` in a docstring is a TeX command written with one
+    backslash in a non-raw string ($\\rho$ became a carriage return in two docstrings);
+    every module, class, function and method of the package is read."""
+    import importlib
+    import inspect
+    import pkgutil
+
+    bad = []
+    for info in pkgutil.walk_packages(dm.__path__, "diffmesh."):
+        mod = importlib.import_module(info.name)
+        objects = [(info.name, mod)]
+        for name, obj in vars(mod).items():
+            objects.append((f"{info.name}.{name}", obj))
+            if inspect.isclass(obj):
+                objects += [(f"{info.name}.{name}.{k}", v) for k, v in vars(obj).items()]
+        for where, obj in objects:
+            doc = getattr(obj, "__doc__", None)
+            if isinstance(doc, str) and any(c in doc for c in "\r\a\b\f\v"):
+                bad.append(where)
+    assert bad == []
