@@ -116,7 +116,11 @@ class FeasibleBacktracking(eqx.Module):
 
         def cond(c):
             a, it, (_, _, e1, _, _) = c
-            return ((e1 > e0 + slack) | ~jnp.isfinite(e1)) & (it <= self.max_halvings)
+            # a trial below min_alpha is never accepted (`ok` below): no more halvings
+            # then (measured: a Lloyd direction that raised the energy at every length
+            # cost 40 evaluations per try, 20 of them past min_alpha)
+            more = (it == 0) | (a >= self.min_alpha)
+            return ((e1 > e0 + slack) | ~jnp.isfinite(e1)) & (it <= self.max_halvings) & more
 
         def body(c):
             a, it, _ = c
