@@ -524,9 +524,7 @@ class CVTEnergy(AbstractEnergy):
         program (evaluated op by op they were some 40 dispatches and small compilations
         per mesh size)."""
         covered = self._covered_area(mesh.points, mesh)
-        n_clipped = cvt_fan_terms(
-            mesh.points, mesh, self.rho, self._region, self.quad_degree, None
-        )[0]
+        n_clipped = self.clipped_count(mesh)  # inlined into this program
         return covered, n_clipped, self._covers(covered, mesh.points.dtype, mesh)
 
     def _capacity(self, mesh: Mesh) -> int:
