@@ -25,7 +25,7 @@ edge constrained. So the pytree, the checkpoints and the files are unchanged, an
   (`internal.is_padding`) and leave it out; `Mesh.edges()`, `boundary_edges()` and
   `constrained_edges()` do not list its degenerate edges;
 - `v` is a boundary vertex, so code that reads `neighbors < 0` as "on the hull" (the CVT
-  interior-cells variant, the ODT boundary rule) learns nothing new.
+  mesh-smoothing variant, the ODT boundary rule) learns nothing new.
 
 - the CVT kernels: `fan_moments` takes its circumcenter at `v` too (its pieces are the
   point `v`: zero moments, never clipped), and `vertex_rings` leaves its corners out of

@@ -481,7 +481,7 @@ def optimize(
 
     - `mesh`: the starting `Mesh` (valid, boundary tagged).
     - `energy`: `"odt"`, `"cvt"` or an `AbstractEnergy`. `"cvt"` clips cells to `domain`
-      when it is convex and uses the interior-cells variant otherwise.
+      when it is convex and cuts them by its boundary otherwise.
     - `method`: `"odt-fixed-point"` (default for ODT), `"cvt-lloyd"` (default for CVT),
       `"fixed-point"` (the same iteration for any energy: a step to `energy.update`),
       `"lbfgs"`, `"bfgs"`, `"nonlinear-cg"` or `"gradient-descent"` (optimistix

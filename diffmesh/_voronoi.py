@@ -54,7 +54,7 @@ def halfplanes(domain) -> Float[Array, "n_edges 2 2"]:
     if not domain.is_convex:
         raise ValueError(
             "`domain` is not convex: clipped Voronoi cells (all sites free) need a convex "
-            "domain; use the interior-cells (mesh-smoothing) CVT on non-convex domains."
+            "domain; a non-convex domain uses `polygon_clip` (cells cut by its boundary)."
         )
     v = np.asarray(domain.vertices, dtype=np.float64)
     return jnp.asarray(np.stack([v, np.roll(v, -1, axis=0)], axis=1))
@@ -390,8 +390,8 @@ def fan_moments(
     - `rho`: an `AbstractDensity`, or `None` for $\\rho = 1$ (closed form).
     - `edges`: `halfplanes(domain)`; or `polygon_clip(domain)` for any polygon (the
       pieces of the triangles `_leaves_polygon` flags are clipped to each convex part of
-      $\\Omega$ and summed: the mesh-smoothing variant of a non-convex domain, whose
-      interior cells are cut by $\\partial\\Omega$); or `None` for no clipping.
+      $\\Omega$ and summed: every cell cut by $\\partial\\Omega$, hull sites' included);
+      or `None` for no clipping.
     - `capacity`: static bound on the number of clipped triangles (default
       `default_clip_capacity(T)`).
 

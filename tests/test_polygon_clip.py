@@ -51,20 +51,45 @@ def _moments(poly: shapely.Polygon, site):
     return mass, site + first / mass, second
 
 
+def _hull_cell(i, pts, tri, cc):
+    """The dual cell of a boundary vertex as one polygon: $p_i$, the midpoint of its
+    first boundary edge, the circumcenters of its triangles in counter-clockwise order
+    (walked by shared edges), the midpoint of its last boundary edge."""
+    ring = np.flatnonzero((tri == i).any(axis=1))
+    step = {}  # the triangle (i, j, k), counter-clockwise, leads from edge ij to edge ik
+    for t in ring:
+        r = list(tri[t])
+        k = r.index(i)
+        step[r[(k + 1) % 3]] = (r[(k + 2) % 3], t)
+    (j,) = set(step) - {k for k, _ in step.values()}  # the first boundary edge
+    chain = [pts[i], 0.5 * (pts[i] + pts[j])]
+    while j in step:
+        j, t = step[j]
+        chain.append(cc[t])
+    chain.append(0.5 * (pts[i] + pts[j]))
+    return shapely.Polygon(chain)
+
+
 def _oracle(mesh, domain):
-    """Moments of $V_i \\cap \\Omega$ for every interior vertex, by shapely."""
+    """Moments of $V_i \\cap \\Omega$ for every interior vertex and every boundary
+    vertex whose cell polygon is simple, by shapely."""
     pts = np.asarray(mesh.points)
     tri = np.asarray(mesh.triangles)
     omega = _shape(domain)
     kinds = np.asarray(mesh.vertex_kind)
     cc = np.array([_circumcenter(pts[t]) for t in tri])
     out = {}
-    for i in np.flatnonzero(kinds == K.INTERIOR):
-        ring = np.flatnonzero((tri == i).any(axis=1))
-        c = cc[ring]
-        order = np.argsort(np.arctan2(c[:, 1] - pts[i, 1], c[:, 0] - pts[i, 0]))
-        cell = shapely.Polygon(c[order])
-        assert cell.is_valid, i  # a Delaunay vertex's cell is convex
+    for i in range(len(pts)):
+        if kinds[i] == K.INTERIOR:
+            ring = np.flatnonzero((tri == i).any(axis=1))
+            c = cc[ring]
+            order = np.argsort(np.arctan2(c[:, 1] - pts[i, 1], c[:, 0] - pts[i, 0]))
+            cell = shapely.Polygon(c[order])
+            assert cell.is_valid, i  # a Delaunay vertex's cell is convex
+        else:
+            cell = _hull_cell(i, pts, tri, cc)
+            if not cell.is_valid:  # a circumcenter chain that crosses itself
+                continue
         cut = cell.intersection(omega)
         parts = list(cut.geoms) if hasattr(cut, "geoms") else [cut]
         mass, first, second = 0.0, np.zeros(2), 0.0
@@ -96,7 +121,8 @@ def test_cut_cells_match_shapely(domain_name, optimise):
     mass, centroid, terms = map(np.asarray, (mass, centroid, terms))
     oracle = _oracle(mesh, domain)
     kinds = np.asarray(mesh.vertex_kind)
-    assert len(oracle) == int((kinds == K.INTERIOR).sum()) > 100
+    inner = int((kinds == K.INTERIOR).sum())
+    assert inner > 100 and len(oracle) >= inner + 0.8 * (len(kinds) - inner)
     got = np.array([[mass[i], *centroid[i], terms[i]] for i in oracle])
     want = np.array([[m, *c, s] for m, c, s in oracle.values()])
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-13)
@@ -104,8 +130,13 @@ def test_cut_cells_match_shapely(domain_name, optimise):
         # the cut changes something: on the start, interior cells reach outside uncut
         uncut = dm.CVTEnergy().terms(mesh.points, mesh)[1]
         assert np.abs(np.asarray(uncut) - mass).max() > 1e-6
-    # boundary vertices have no cell in this variant
-    assert np.all(mass[kinds != K.INTERIOR] == 0)
+    # every vertex has a cell, and the cells partition the domain (shapely's area and
+    # first moment of Omega, which no cell construction enters)
+    assert np.all(mass > 0)
+    omega = _shape(domain)
+    np.testing.assert_allclose(mass.sum(), omega.area, rtol=1e-12)
+    first = (mass[:, None] * centroid).sum(axis=0)
+    np.testing.assert_allclose(first, omega.area * np.asarray(omega.centroid.coords[0]), rtol=1e-12)
     assert float(energy(mesh.points, mesh)) == pytest.approx(terms.sum(), rel=1e-13)
 
 
@@ -160,18 +191,32 @@ def test_cut_cvt_lloyd_keeps_vertices_off_the_l_shape_edges():
     assert domain.contains(np.asarray(sol.mesh.points)[inner]).all()
 
 
-def test_cut_energy_gradient_matches_finite_differences():
-    domain, mesh = _mesh("l_shape", 120, 5, False)
-    energy = dm.CVTEnergy(domain=domain)
-    g = np.asarray(jax.grad(lambda p: energy(p, mesh))(mesh.points))
-    inner = np.flatnonzero(np.asarray(mesh.vertex_kind) == K.INTERIOR)
-    rng = np.random.default_rng(0)
-    d = np.zeros_like(g)
-    d[inner] = rng.standard_normal((inner.size, 2))
-    h = 1e-6
-    p = np.asarray(mesh.points)
-    fd = (float(energy(p + h * d, mesh)) - float(energy(p - h * d, mesh))) / (2 * h)
-    assert np.sum(g * d) == pytest.approx(fd, rel=1e-6)
+@pytest.mark.parametrize("domain_name", sorted(DOMAINS))
+def test_cut_energy_gradient_is_the_seeds_formula_and_lloyd_descends(domain_name):
+    """Finite differences of the energy against the seed's $2 m_i (p_i - c_i)$ (from the
+    shapely-checked moments), on the start and after Lloyd steps. The sum over interior
+    cells alone failed this beside the boundary (its FD 5.9e-4 against the formula's
+    -1.2e-6 on the square with a hole), so near the optimum Lloyd's step raised it."""
+    for optimise in (False, True):
+        domain, mesh = _mesh(domain_name, 150, 5, optimise)
+        energy = dm.CVTEnergy(domain=domain)
+        mass, centroid = (np.asarray(x) for x in energy.terms(mesh.points, mesh)[1:3])
+        p = np.asarray(mesh.points)
+        formula = 2.0 * mass[:, None] * (p - centroid)
+        inner = np.flatnonzero(np.asarray(mesh.vertex_kind) == K.INTERIOR)
+        d = np.zeros_like(p)
+        d[inner] = np.random.default_rng(0).standard_normal((inner.size, 2))
+        h = 1e-6
+        fd = (float(energy(p + h * d, mesh)) - float(energy(p - h * d, mesh))) / (2 * h)
+        assert np.sum(formula * d) == pytest.approx(fd, rel=1e-6)
+        g = np.asarray(jax.grad(energy)(mesh.points, mesh))
+        np.testing.assert_allclose(g[inner], formula[inner], rtol=1e-9, atol=1e-15)
+        # Lloyd's step (interior vertices to their centroids) lowers the energy
+        lloyd = np.zeros_like(p)
+        lloyd[inner] = (centroid - p)[inner]
+        e0 = float(energy(p, mesh))
+        for alpha in (1e-3, 1e-2):
+            assert float(energy(p + alpha * lloyd, mesh)) < e0
 
 
 def _flag(triangle):

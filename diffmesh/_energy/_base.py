@@ -268,11 +268,17 @@ class CVTEnergy(AbstractEnergy):
 
     ``000_6d9cd82716772d5f.txt`` "Voronoi Diagram" and "Centroidal Voronoi tessellation".
     With a convex `domain`, every site is free and its Voronoi cell is clipped exactly to
-    $\\Omega$. With a non-convex `domain` (holes allowed), only interior vertices
-    contribute, each with its dual cell cut by $\\partial\\Omega$: $V_i \\cap \\Omega$ (the
-    mesh-smoothing variant; the boundary vertices move by the boundary rule of the loop,
-    not by their cells). With `domain=None`, interior vertices with their unclipped dual
-    cells. The mesh must be Delaunay (flip first).
+    $\\Omega$. With a non-convex `domain` (holes allowed), every vertex contributes its
+    dual cell cut by $\\partial\\Omega$, $V_i \\cap \\Omega$; the boundary vertices move by
+    the boundary rule of the loop. The cut cells partition $\\Omega$ and meet on
+    bisectors, so the seed's gradient $2 m_i (p_i - c_i)$ is exact and Lloyd's step is a
+    descent direction. (Until 2026-12 only interior vertices counted there. That sum's
+    gradient is not $2 m_i (p_i - c_i)$ beside the boundary: the cells of interior
+    vertices grow into the uncounted boundary cells. Its minimiser is not Lloyd's fixed
+    point, and near that point Lloyd's step raised it: on the square with a hole the
+    line search then halved to its floor at every step.) With `domain=None`, the
+    mesh-smoothing variant: interior vertices with their unclipped dual cells (hull
+    cells are unbounded). The mesh must be Delaunay (flip first).
 
     Why cut the cells of a non-convex domain: an interior vertex beside a boundary edge
     whose triangle is obtuse at it has its circumcenter beyond the edge, so its unclipped
@@ -416,10 +422,12 @@ class CVTEnergy(AbstractEnergy):
     @energy_entry_point
     def __call__(self, points, mesh):
         points = jnp.asarray(points)
-        if self.algorithm != "polygon" and self.edges is not None:
+        if self.algorithm != "polygon" and self._region is not None:
             energy, n_clipped = cvt_fan_energy(
-                points, mesh, self.rho, self.edges, self.quad_degree, self.clip_capacity
+                points, mesh, self.rho, self._region, self.quad_degree, self.clip_capacity
             )
+            if self.clip is not None:  # the fan alone (`algorithm='polygon'` is refused)
+                return jnp.where(n_clipped <= self._capacity(mesh), energy, jnp.nan)
             ok = self._fan_ok(points, mesh, n_clipped)
             if self.algorithm == "fan":
                 return jnp.where(ok, energy, jnp.nan)
@@ -432,9 +440,9 @@ class CVTEnergy(AbstractEnergy):
     @energy_entry_point
     def value_grad_update(self, mesh, *, fixed_boundary=False, with_update=True):
         """One fan (or polygon) evaluation gives the energy, the seed's gradient
-        $2 m_i (p_i - c_i)$ and Lloyd's map $c_i$ together, when every site is free
-        (a convex `domain`); autodiff otherwise."""
-        if self.edges is None:
+        $2 m_i (p_i - c_i)$ and Lloyd's map $c_i$ together, when every site has a cell
+        (a `domain`); autodiff otherwise."""
+        if self._region is None:
             return autodiff_value_grad_update(self, mesh, with_update=with_update)
         _, mass, centroid, terms = self.terms(mesh.points, mesh)
         g = cvt_gradient(mesh.points, mass, centroid)
@@ -452,15 +460,16 @@ class CVTEnergy(AbstractEnergy):
         )
 
     def gradient(self, mesh: Mesh) -> Float[Array, "n_points 2"]:
-        """The seed's analytic gradient $2 m_i (p_i - c_i)$ (zero rows for the sites the
-        interior-cells variant excludes)."""
+        """The seed's analytic gradient $2 m_i (p_i - c_i)$ (zero rows for the hull sites
+        the mesh-smoothing variant, `domain=None`, excludes)."""
         _, mass, centroid, _ = self.terms(mesh.points, mesh)
         return cvt_gradient(mesh.points, mass, centroid)
 
     def update(self, mesh):
-        """Lloyd's map $p_i \\leftarrow c_i$; excluded sites (interior mode) stay put."""
+        """Lloyd's map $p_i \\leftarrow c_i$; the hull sites of the mesh-smoothing variant
+        (`domain=None`) stay put."""
         _, mass, centroid, _ = self.terms(mesh.points, mesh)
-        if self.edges is None:
+        if self._region is None:
             free = mesh.vertex_kind == VertexKind.INTERIOR
             return jnp.where(free[:, None], centroid, mesh.points)
         return centroid
@@ -598,6 +607,6 @@ def cvt_energy(
     `CVTEnergy` (``000_6d9cd82716772d5f.txt`` "Centroidal Voronoi tessellation").
 
     **Arguments:** `points` `(N, 2)`; `mesh`; `rho`, `domain` as `CVTEnergy` (`None`: the
-    interior-cells variant); `quad_degree`.
+    mesh-smoothing variant, interior cells only); `quad_degree`.
     """
     return CVTEnergy(rho, domain, quad_degree=quad_degree)(points, mesh)

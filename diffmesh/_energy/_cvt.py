@@ -19,7 +19,7 @@ from jaxtyping import Array, Float
 
 from .._density import Uniform
 from .._mesh import Mesh
-from .._voronoi import PolygonClip, cell_moments, fan_moments, voronoi_cells
+from .._voronoi import cell_moments, fan_moments, voronoi_cells
 
 
 @eqx.filter_jit
@@ -49,7 +49,8 @@ def cvt_gradient(
 def _fan(points, tri, nbr, rho, edges, quad_degree: int, capacity):
     """`(n_clipped, mass, first, energy)` per site from `fan_moments`, with $\\rho$ scaled
     in closed form when uniform and hull sites zeroed in the mesh-smoothing variant
-    (`edges` None, or a `PolygonClip` that cuts the interior cells by $\\partial\\Omega$)."""
+    (`edges` None). With a `PolygonClip` every site keeps its cut cell: the cells then
+    partition $\\Omega$, so the seed's gradient $2 m_i (p_i - c_i)$ holds for the sum."""
     if isinstance(rho, Uniform):
         mass, first, energy, n_clipped = fan_moments(
             points, tri, None, edges, quad_degree, capacity
@@ -57,8 +58,9 @@ def _fan(points, tri, nbr, rho, edges, quad_degree: int, capacity):
         mass, first, energy = rho.value * mass, rho.value * first, rho.value * energy
     else:
         mass, first, energy, n_clipped = fan_moments(points, tri, rho, edges, quad_degree, capacity)
-    if edges is None or isinstance(edges, PolygonClip):
-        # hull vertices have no cell in the mesh-smoothing variant
+    if edges is None:
+        # hull vertices have no cell in the mesh-smoothing variant (their cells are
+        # unbounded)
         k = jnp.arange(3)
         ends = jnp.stack([tri[:, (k + 1) % 3], tri[:, (k + 2) % 3]], axis=-1)  # (T, 3, 2)
         hit = jnp.where((nbr < 0)[..., None], ends, points.shape[0]).reshape(-1)
