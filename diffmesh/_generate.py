@@ -176,7 +176,12 @@ def generate_mesh(
       n = 1e4 (seeds 0-3, 60 steps on the fine level): 150 (a start of 178 vertices,
       three splits) gives N E 0.16474-0.16543, mean 0.16508; 1500 (2,549 vertices, one
       split) 0.16493-0.16522, mean 0.16508.
-    - `method`: as `optimize` (default: the energy's fixed point).
+    - `method`: as `optimize`. Default: `"lbfgs"` (the safeguarded one) for CVT, the
+      fixed point for ODT. Measured for CVT on the unit square (seeds 4-8, none used
+      before for tuning; cold, one core, the other busy): at n = 1e4, N E
+      0.16429-0.16452 and min angle 36.2-38.9 degrees, against Lloyd's 0.16497-0.16512
+      and 34.6-39.3; at n = 1e5 (seed 4) 0.16210 / 37.4 degrees in 71.9 s against
+      Lloyd's 0.16272 / 31.2 in 77.1 s.
     - `coarse_steps`, `level_steps`: most iterations on the coarse level and on each
       finer level.
     - `max_splits`: most 1:4 splits between two optimised levels (1 optimises after
@@ -227,7 +232,9 @@ def generate_mesh(
     groups = _split_groups(splits, max_splits)
     mesh, _ = _coarse_start(domain, int(n), splits, seed, rho)
     if method is None:
-        method = default_method(energy)
+        # Lloyd stops short of the quasi-Newton's energy and angles on the fine levels
+        # (measured: see `method` above)
+        method = "lbfgs" if energy == "cvt" else default_method(energy)
     kw = dict(rho=rho, domain=domain, **options)
     if energy == "odt":
         kw["u"] = u
