@@ -181,7 +181,9 @@ def generate_mesh(
       before for tuning; cold, one core, the other busy): at n = 1e4, N E
       0.16429-0.16452 and min angle 36.2-38.9 degrees, against Lloyd's 0.16497-0.16512
       and 34.6-39.3; at n = 1e5 (seed 4) 0.16210 / 37.4 degrees in 71.9 s against
-      Lloyd's 0.16272 / 31.2 in 77.1 s.
+      Lloyd's 0.16272 / 31.2 in 77.1 s. It costs time: at n = 1e5, seed 0, both cores,
+      one after the other: 46.6 s cold and 9.8 s warm (0.16223 / 37.8 degrees) against
+      Lloyd's 38.9 and 6.7 s (0.16290 / 36.1 degrees).
     - `coarse_steps`, `level_steps`: most iterations on the coarse level and on each
       finer level.
     - `max_splits`: most 1:4 splits between two optimised levels (1 optimises after
