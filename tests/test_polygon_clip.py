@@ -191,7 +191,10 @@ def test_cut_cvt_lloyd_keeps_vertices_off_the_l_shape_edges():
     assert domain.contains(np.asarray(sol.mesh.points)[inner]).all()
 
 
-@pytest.mark.parametrize("domain_name", sorted(DOMAINS))
+# the holed square's 8-part clip compiles for minutes in a loop: slow, as elsewhere
+@pytest.mark.parametrize(
+    "domain_name", ["l_shape", pytest.param("square_with_hole", marks=pytest.mark.slow)]
+)
 def test_cut_energy_gradient_is_the_seeds_formula_and_lloyd_descends(domain_name):
     """Finite differences of the energy against the seed's $2 m_i (p_i - c_i)$ (from the
     shapely-checked moments), on the start and after Lloyd steps. The sum over interior
