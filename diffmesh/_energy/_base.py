@@ -361,7 +361,8 @@ class CVTEnergy(AbstractEnergy):
 
     @property
     def _fan_only(self) -> bool:
-        # without a domain the fan needs no coverage, so "auto" is the fan
+        # without a domain the fan needs no coverage, and a non-convex domain has no
+        # polygon algorithm: "auto" is the fan for both
         return self.algorithm == "fan" or (self.algorithm == "auto" and self.edges is None)
 
     def for_mesh(self, mesh: Mesh) -> CVTEnergy:
@@ -401,15 +402,10 @@ class CVTEnergy(AbstractEnergy):
         n_clipped, mass, centroid, energy = cvt_fan_terms(
             points, mesh, self.rho, self._region, self.quad_degree, self.clip_capacity
         )
-        if self.edges is None:
-            if self.clip is not None:  # more flagged triangles than the buffer: not exact
-                ok = n_clipped <= self._capacity(mesh)
-                mass, centroid, energy = (
-                    jnp.where(ok, x, jnp.nan) for x in (mass, centroid, energy)
-                )
+        if self._region is None:
             return None, mass, centroid, energy
         ok = self._fan_ok(points, mesh, n_clipped)
-        if self.algorithm == "fan":
+        if self._fan_only:
             nan = lambda x: jnp.where(ok, x, jnp.nan)
             return None, nan(mass), nan(centroid), nan(energy)
         mass, centroid, energy = jax.lax.cond(
@@ -426,10 +422,8 @@ class CVTEnergy(AbstractEnergy):
             energy, n_clipped = cvt_fan_energy(
                 points, mesh, self.rho, self._region, self.quad_degree, self.clip_capacity
             )
-            if self.clip is not None:  # the fan alone (`algorithm='polygon'` is refused)
-                return jnp.where(n_clipped <= self._capacity(mesh), energy, jnp.nan)
             ok = self._fan_ok(points, mesh, n_clipped)
-            if self.algorithm == "fan":
+            if self._fan_only:
                 return jnp.where(ok, energy, jnp.nan)
             return jax.lax.cond(
                 ok, lambda: energy, lambda: jnp.sum(self._polygon_terms(points, mesh)[3])
@@ -557,8 +551,12 @@ class CVTEnergy(AbstractEnergy):
 
     def _fan_ok(self, points, mesh, n_clipped):
         """Whether the fan algorithm's moments are exact: at most `clip_capacity` clipped
-        triangles, and the mesh covers $\\Omega$ (its boundary on $\\partial\\Omega$, or
-        ghost vertices around it: `free_site_mesh`)."""
+        triangles, and, in a convex domain, the mesh covers $\\Omega$ (its boundary on
+        $\\partial\\Omega$, or ghost vertices around it: `free_site_mesh`). A non-convex
+        domain has no other algorithm to fall back on, and its mesh is not tested for
+        coverage (as in `check`)."""
+        if self.clip is not None:
+            return n_clipped <= self._capacity(mesh)
         covered = self._covered_area(points, mesh)
         return (n_clipped <= self._capacity(mesh)) & self._covers(covered, points.dtype, mesh)
 
