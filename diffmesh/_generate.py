@@ -234,9 +234,9 @@ def generate_mesh(
     groups = _split_groups(splits, max_splits)
     mesh, _ = _coarse_start(domain, int(n), splits, seed, rho)
     if method is None:
-        # Lloyd stops short of the quasi-Newton's energy and angles on the fine levels
-        # (measured: see `method` above)
-        method = "lbfgs" if energy == "cvt" else default_method(energy)
+        # for CVT the L-BFGS: Lloyd stops short of its energy and angles on the fine
+        # levels (measured: see `method` above)
+        method = default_method(energy)
     kw = dict(rho=rho, domain=domain, **options)
     if energy == "odt":
         kw["u"] = u

@@ -296,11 +296,28 @@ def _jit_run(opt, carry, stop_at):
 
 
 def default_method(energy) -> str:
-    """The energy's own fixed-point method (`"odt-fixed-point"` for ODT, given as `"odt"`
-    or an `ODTEnergy`; `"cvt-lloyd"` for CVT), or `"lbfgs"` for an energy without one."""
+    """The method `optimize` runs when none is given: the ODT fixed point for ODT (given
+    as `"odt"` or an `ODTEnergy`; with its CVT warm start, `SolverOptions.warm_start`),
+    the safeguarded L-BFGS (`"lbfgs"`) for CVT: an energy's `preferred_method`, else its
+    own `fixed_point_method`, else `"lbfgs"`.
+
+    Why L-BFGS for CVT, not Lloyd (the CVT default until 2026-12-21, still
+    `method="cvt-lloyd"`): from random starts on the unit square it ends lower and better
+    shaped and meets the quality target in fewer iterations (`bench_quality.py`, 300
+    steps, seeds 0 and 1: N E 0.16510 / 0.16501 against Lloyd's 0.16582 / 0.16577 at
+    N = 1e4, 0.16269 against 0.16338 / 0.16336 at 1e5, 0.16196 against 0.16261 at 1e6;
+    `bench_time_to_quality.py`: N E <= 0.165 with min angle >= 30 in 15 iterations
+    against 63-65 at 1e5)."""
     if isinstance(energy, str):
-        return {"odt": "odt-fixed-point"}.get(energy, "cvt-lloyd")
-    return energy.fixed_point_method or "lbfgs"
+        return "odt-fixed-point" if energy == "odt" else "lbfgs"
+    return energy.preferred_method or energy.fixed_point_method or "lbfgs"
+
+
+def _own_fixed_point(energy) -> str | None:
+    """The energy's own fixed-point method (`"odt-fixed-point"`, `"cvt-lloyd"`), or None."""
+    if isinstance(energy, str):
+        return {"odt": "odt-fixed-point", "cvt": "cvt-lloyd"}.get(energy)
+    return energy.fixed_point_method if isinstance(energy, AbstractEnergy) else None
 
 
 def _energy_by_name(energy, rho, u, domain, options: SolverOptions):
@@ -482,7 +499,8 @@ def optimize(
     - `mesh`: the starting `Mesh` (valid, boundary tagged).
     - `energy`: `"odt"`, `"cvt"` or an `AbstractEnergy`. `"cvt"` clips cells to `domain`
       when it is convex and cuts them by its boundary otherwise.
-    - `method`: `"odt-fixed-point"` (default for ODT), `"cvt-lloyd"` (default for CVT),
+    - `method`: `"odt-fixed-point"` (default for ODT), `"cvt-lloyd"` (Lloyd; the CVT
+      default before 2026-12-21), `"lbfgs"` (default for CVT; `default_method` says why),
       `"fixed-point"` (the same iteration for any energy: a step to `energy.update`),
       `"lbfgs"`, `"bfgs"`, `"nonlinear-cg"` or `"gradient-descent"` (optimistix
       minimisers stepped through `init`/`step`).
@@ -607,7 +625,7 @@ def _resolve_warm_start(options: SolverOptions, energy, u, n_points: int) -> Sol
 def _lloyd_warm_start(mesh, energy, rho, domain, options, reorder, resume=None):
     """`options.warm_start` Lloyd iterations for an ODT run, with its density and
     boundary rule: `(mesh, stage record)`; read from the checkpoint `resume` when given."""
-    own = default_method(energy) if isinstance(energy, str | AbstractEnergy) else None
+    own = _own_fixed_point(energy)
     if own != "odt-fixed-point":
         raise OptionError("warm_start", "`warm_start` applies to the ODT energy only.")
     if not isinstance(energy, str):

@@ -51,9 +51,9 @@ RUNS = [
     ),
 ]
 # compile time dominates (~3-6 s per ODT run, ~10-20 s per CVT run on 2 busy cores): of
-# the CVT runs only Lloyd's runs by default
+# the CVT runs only the default method's (L-BFGS) runs in CI
 SLOW = {
-    ("cvt", "lbfgs"),  # also run by test_optimize.py's convergence test
+    ("cvt", "cvt-lloyd"),
     ("cvt", "bfgs"),
     ("cvt", "nonlinear-cg"),
     ("cvt", "gradient-descent"),
@@ -72,6 +72,20 @@ MUST_CONVERGE = {("odt", "lbfgs"), ("odt", "bfgs")}
 
 def test_every_method_is_covered():
     assert {m for _, m in RUNS} == set(dm.METHODS)
+
+
+def test_the_default_methods_are_the_robust_ones():
+    """`method=None` runs the ODT fixed point for ODT and the safeguarded L-BFGS for CVT
+    (Lloyd stays `"cvt-lloyd"`): the default run is the named run, iterate for iterate,
+    and a different one from Lloyd's."""
+    assert dm.default_method("odt") == dm.default_method(dm.ODTEnergy()) == "odt-fixed-point"
+    assert dm.default_method("cvt") == dm.default_method(dm.CVTEnergy()) == "lbfgs"
+    default, lbfgs, lloyd = solve("cvt", None), solve("cvt", "lbfgs"), solve("cvt", "cvt-lloyd")
+    assert np.array_equal(np.asarray(default.mesh.points), np.asarray(lbfgs.mesh.points))
+    assert np.array_equal(default.history["energy"], lbfgs.history["energy"])
+    assert not np.array_equal(
+        default.history["energy"], lloyd.history["energy"][: default.n_steps + 1]
+    )
 
 
 @pytest.mark.parametrize("energy, method", PARAMS)

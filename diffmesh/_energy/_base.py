@@ -94,6 +94,9 @@ class AbstractEnergy(eqx.Module):
 
     fixed_point_method: ClassVar[str | None] = None
     """The name of the method that steps to `update` (`None`: no such method)."""
+    preferred_method: ClassVar[str | None] = None
+    """The method `optimize` runs when none is given (`None`: `fixed_point_method`, or
+    `"lbfgs"` without one; `default_method`)."""
     needs_delaunay: ClassVar[bool] = False
     """Whether the energy is only defined on the Delaunay mesh (then `flip="never"` is
     refused)."""
@@ -315,6 +318,8 @@ class CVTEnergy(AbstractEnergy):
     clip_capacity: int | None = eqx.field(static=True)
 
     fixed_point_method: ClassVar[str | None] = "cvt-lloyd"
+    # from random starts lower and better shaped than Lloyd (`default_method`)
+    preferred_method: ClassVar[str | None] = "lbfgs"
     needs_delaunay: ClassVar[bool] = True
     order_invariant: ClassVar[bool] = True
 
