@@ -53,20 +53,51 @@ def project_points(mesh: Mesh, y, p0, *, fix_boundary: bool = False):
     return jnp.where(interior, y, jnp.where(sliding, on_line, p0))
 
 
-def max_feasible_step(points, triangles, d) -> Float[Array, ""]:
-    """Largest $\\alpha$ keeping every triangle positively oriented (see
-    `feasible_steps`)."""
-    return jnp.min(feasible_steps(points, triangles, d))
+def max_feasible_step(points, triangles, d, floor=None) -> Float[Array, ""]:
+    """Largest $\\alpha$ keeping every triangle positively oriented, and above `floor`
+    (see `feasible_steps`)."""
+    return jnp.min(feasible_steps(points, triangles, d, floor))
 
 
-def feasible_steps(points, triangles, d) -> Float[Array, " n_triangles"]:
+COLLAPSE_FLOOR = 0.05
+"""The thinnest a triangle on the boundary may become: the height of the vertex opposite a
+boundary edge over that edge's length (`collapse_floor`; 0.05 is an angle of about 5.7
+degrees at the edge when the vertex is above its midpoint)."""
+
+
+def collapse_floor(mesh: Mesh) -> Float[Array, " n_triangles"]:
+    """Per triangle, the doubled area that a step may not take it below: $\\eta\\,|e|^2$
+    for a triangle with a boundary edge $e$ (the largest over its boundary edges;
+    $\\eta$ = `COLLAPSE_FLOOR`), 0 for the others.
+
+    Why: an interior vertex that approaches an interior edge enters the circumcircle
+    across it and the next flip removes the thin triangle; across a boundary edge there is
+    no flip. Measured (issue-12 start, N = 1e4, seed 0, ODT L-BFGS with
+    `boundary="slide"`): the energy fell as a vertex 4.4e-4 below the top side moved onto
+    it (ODT's flat triangle contributes nothing), each step a fixed fraction of the way
+    the validity limit allowed, until at iteration 20 its triangle's area rounded to
+    zero and the flips after it left duplicate triangles. A triangle already thinner than
+    the floor (a random start's) may not get thinner (`feasible_steps`).
+    """
+    p = mesh.points[mesh.triangles]  # (T, 3, 2); edge opposite corner k: (k+1, k+2)
+    e = jnp.roll(p, -2, axis=1) - jnp.roll(p, -1, axis=1)
+    ell2 = jnp.sum(e * e, axis=-1)
+    on_boundary = mesh.neighbors < 0
+    return COLLAPSE_FLOOR * jnp.max(jnp.where(on_boundary, ell2, 0.0), axis=-1)
+
+
+def feasible_steps(points, triangles, d, floor=None) -> Float[Array, " n_triangles"]:
     """Per triangle, the largest $\\alpha$ such that $P + s\\,d$ keeps it positively
-    oriented for all $s \\in [0, \\alpha)$ (may be `inf`).
+    oriented for all $s \\in [0, \\alpha)$ (may be `inf`); with `floor` (a doubled area
+    per triangle, `collapse_floor`), such that its doubled area stays at or above `floor`,
+    or, for a triangle already below it, does not decrease.
 
     Per triangle the doubled area along the step is the quadratic
     $A(s) = A_0 + b\\,s + c\\,s^2$ with $A_0 = e_1\\times e_2$,
     $b = e_1\\times f_2 + f_1\\times e_2$, $c = f_1\\times f_2$ ($e_k$ the edge vectors, $f_k$
-    their changes); its smallest positive root bounds the step.
+    their changes); its smallest positive root bounds the step (of $A(s) - $ `floor`
+    with a floor; below it, $b < 0$ gives 0 and otherwise the root $-b / c$ of
+    $A(s) = A_0$).
     """
     # one (T,) array per corner coordinate (see `_fast`)
     (x0, x1, x2), (y0, y1, y2) = corner_xy(points, triangles)
@@ -76,10 +107,15 @@ def feasible_steps(points, triangles, d) -> Float[Array, " n_triangles"]:
     a0 = e1x * e2y - e1y * e2x
     b = (e1x * f2y - e1y * f2x) + (f1x * e2y - f1y * e2x)
     c = f1x * f2y - f1y * f2x
+    inf = jnp.asarray(jnp.inf, dtype=points.dtype)
+    below = None
+    if floor is not None:
+        below = (a0 <= floor) & (floor > 0)
+        # the roots of A(s) - floor; a floor of 0 leaves the test as it was, bit for bit
+        a0 = jnp.where(below, a0, a0 - floor)
     disc = b * b - 4.0 * c * a0
     sq = jnp.sqrt(jnp.maximum(disc, 0.0))
     qq = -0.5 * (b + jnp.where(b >= 0, sq, -sq))
-    inf = jnp.asarray(jnp.inf, dtype=points.dtype)
     safe_q = jnp.where(qq == 0, 1.0, qq)
     safe_c = jnp.where(c == 0, 1.0, c)
     r1 = jnp.where((c != 0) & (disc >= 0), qq / safe_c, inf)
@@ -87,7 +123,12 @@ def feasible_steps(points, triangles, d) -> Float[Array, " n_triangles"]:
     lin = jnp.where((c == 0) & (b < 0), -a0 / jnp.where(b == 0, 1.0, b), inf)
     roots = jnp.stack([r1, r2, lin], axis=-1)
     roots = jnp.where(roots > 0, roots, inf)
-    return jnp.min(roots, axis=-1)
+    out = jnp.min(roots, axis=-1)
+    if below is not None:
+        thinner = jnp.where(c < 0, -b / jnp.where(c < 0, c, -1.0), inf)
+        grows = jnp.where(b > 0, thinner, jnp.where((b == 0) & (c >= 0), inf, 0.0))
+        out = jnp.where(below, grows, out)
+    return out
 
 
 def local_spacing(mesh: Mesh, *, longest: bool = False) -> Float[Array, " n_points"]:

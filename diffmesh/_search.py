@@ -1,7 +1,7 @@
 """The line search of the fixed-point methods: cut to validity, flip, backtrack.
 
-A step never leaves an inverted triangle: it is limited by `max_feasible_step` (times a
-safety factor), and vertices whose triangles would block half a step are slowed, or
+A step never leaves an inverted triangle, nor one on the boundary thinner than
+`collapse_floor` allows: it is limited by `max_feasible_step` (times a safety factor), and vertices whose triangles would block half a step are slowed, or
 wait (`hold_blocking`); then it is halved until the energy of the flipped mesh does not
 increase.
 """
@@ -12,15 +12,17 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._boundary import feasible_steps, max_feasible_step
+from ._boundary import collapse_floor, feasible_steps, max_feasible_step
 from ._dtype import rounding_floor
 
 
-def hold_blocking(p, tri, d, safety, fraction, max_rounds: int = 16, scale_rounds: int = 8):
+def hold_blocking(
+    p, tri, d, safety, fraction, max_rounds: int = 16, scale_rounds: int = 8, floor=None
+):
     """`(d with the blocking vertices slowed or held, largest feasible step of it)`.
 
-    A triangle blocks when it would invert before `fraction` of the step (times
-    `safety`). For `scale_rounds` rounds the vertices of every blocking triangle are
+    A triangle blocks when it would invert (or, with `floor`, become thinner than it
+    allows: `collapse_floor`) before `fraction` of the step (times `safety`). For `scale_rounds` rounds the vertices of every blocking triangle are
     slowed, each by the smallest factor among its blocking triangles, so that the
     triangle alone would block only at twice `fraction`; after that, the vertices of
     triangles still blocking are held (zero step). Repeated, because changing a vertex's
@@ -38,7 +40,7 @@ def hold_blocking(p, tri, d, safety, fraction, max_rounds: int = 16, scale_round
     n = p.shape[0]
 
     def step_of(dw):
-        return safety * feasible_steps(p, tri, dw)
+        return safety * feasible_steps(p, tri, dw, floor)
 
     def cond(c):
         it, _, _, a = c
@@ -61,7 +63,7 @@ def hold_blocking(p, tri, d, safety, fraction, max_rounds: int = 16, scale_round
 
     init = (0, jnp.ones(n, dtype=p.dtype), d, step_of(d))
     _, _, d, _ = jax.lax.while_loop(cond, body, init)
-    return d, max_feasible_step(p, tri, d)
+    return d, max_feasible_step(p, tri, d, floor)
 
 
 class StepResult(eqx.Module):
@@ -102,7 +104,7 @@ class FeasibleBacktracking(eqx.Module):
         p, tri = mesh.points, mesh.triangles
         # One vertex heading into a degenerate triangle must not stall all the others:
         # vertices of triangles that would block a step of 1/2 are slowed, or wait.
-        d, amax = hold_blocking(p, tri, d, self.safety, 0.5)
+        d, amax = hold_blocking(p, tri, d, self.safety, 0.5, floor=collapse_floor(mesh))
         alpha = jnp.minimum(1.0, self.safety * amax)
         # rounding: equal energies are not an increase (1e-14 in float64; 32 ulps in
         # float32, whose sums of 1e5 terms round at that level)

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checkpoint
-from ._boundary import local_spacing, trace_targets
+from ._boundary import collapse_floor, local_spacing, trace_targets
 from ._checkpoint import checkpoints
 from ._domain import Polygon
 from ._dtype import rounding_floor
@@ -182,7 +182,7 @@ class Optimizer(eqx.Module):
         reach = dn <= limit
         d = d * jnp.minimum(1.0, limit / jnp.where(dn > 0, dn, 1.0))[:, None]
         wanted = d
-        d, amax = hold_blocking(p, tri, d, _PLACE_SAFETY, 1.0)
+        d, amax = hold_blocking(p, tri, d, _PLACE_SAFETY, 1.0, floor=collapse_floor(mesh))
         alpha = jnp.minimum(1.0, _PLACE_SAFETY * amax)
         # slowed vertices (`hold_blocking`) take their slowed step, not the target
         whole = jnp.all(d == wanted, axis=-1, keepdims=True)

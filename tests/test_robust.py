@@ -224,3 +224,90 @@ def test_default_warm_start_only_for_isotropic_odt():
     # the warm start's run through `optimize` (its stages, their step counts): CI's
     # tests/test_checkpoint.py::test_resume_after_a_warm_start_reads_it_from_the_checkpoint
     # (an optimize here compiled the CVT L-BFGS loop once more, 40 s of CI)
+
+
+def _doubled_area(p):
+    return (p[1, 0] - p[0, 0]) * (p[2, 1] - p[0, 1]) - (p[1, 1] - p[0, 1]) * (p[2, 0] - p[0, 0])
+
+
+def _first_below(p, d, floor, smax=2.0, k=200_001):
+    """Brute force: the first s on a fine grid where the doubled area of `p + s d`
+    falls below `floor` (or, when it starts below, below its start)."""
+    s = np.linspace(0.0, smax, k)
+    q = p[None] + s[:, None, None] * d[None]
+    a = (q[:, 1, 0] - q[:, 0, 0]) * (q[:, 2, 1] - q[:, 0, 1]) - (q[:, 1, 1] - q[:, 0, 1]) * (
+        q[:, 2, 0] - q[:, 0, 0]
+    )
+    bound = min(floor, a[0])
+    bad = np.flatnonzero(a < bound - 1e-12)
+    return s[bad[0]] if bad.size else np.inf
+
+
+@pytest.mark.parametrize("h", [0.3, 0.2, 0.02])
+@pytest.mark.parametrize(
+    "d",
+    [
+        [[0, 0], [0, 0], [0, -1]],  # the vertex straight at its boundary edge
+        [[-0.3, 0], [0.4, 0], [0.2, -0.5]],  # the edge's ends slide apart as it comes
+        [[0, 0], [0, 0], [0.7, 0]],  # parallel to the edge: the area is unchanged
+        [[0, 0], [0, 0], [0, 1]],  # away from it
+    ],
+)
+def test_feasible_steps_keep_a_boundary_triangle_above_its_collapse_floor(h, d):
+    """`feasible_steps(floor=...)` against a brute-force scan of the area along the step:
+    the largest step keeping the doubled area >= floor, or for a triangle already
+    thinner, not thinner than it is."""
+    from diffmesh._boundary import COLLAPSE_FLOOR, feasible_steps
+
+    p = np.array([[0.0, 0.0], [1.0, 0.0], [0.4, h]])
+    d = np.array(d, float)
+    floor = COLLAPSE_FLOOR * 1.0  # eta |e|^2 with |e| = 1
+    got = float(feasible_steps(p, np.array([[0, 1, 2]]), d, np.array([floor]))[0])
+    want = _first_below(p, d, floor)
+    if np.isinf(want):
+        assert got > 2.0  # nothing below the floor on the scanned range
+    else:
+        assert abs(got - want) <= 2e-5, (got, want)
+    # without a floor: the old test, the area's first zero
+    plain = float(feasible_steps(p, np.array([[0, 1, 2]]), d)[0])
+    assert plain >= got
+
+
+def test_collapse_floor_is_eta_times_the_longest_boundary_edge_squared():
+    """Hand-drawn: the unit square split by its diagonal (every triangle has two boundary
+    edges of length 1) and a fan of four around the centre (one boundary edge each)."""
+    from diffmesh._boundary import COLLAPSE_FLOOR, collapse_floor
+
+    two = dm.Mesh.from_arrays(
+        np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float), np.array([[0, 1, 2], [0, 2, 3]])
+    )
+    np.testing.assert_allclose(np.asarray(collapse_floor(two)), [COLLAPSE_FLOOR] * 2)
+    fan = dm.Mesh.from_arrays(
+        np.array([[0, 0], [2, 0], [2, 1], [0, 1], [1, 0.5]], float),
+        np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]),
+    )
+    np.testing.assert_allclose(
+        np.asarray(collapse_floor(fan)), COLLAPSE_FLOOR * np.array([4.0, 1.0, 4.0, 1.0])
+    )
+
+
+def test_odt_lbfgs_on_a_sliding_boundary_never_collapses_a_triangle_onto_a_side():
+    """Issue 12's random start (N = 1e4, seed 0; `bench_quality.issue_start`), ODT
+    L-BFGS with `boundary="slide"`: before `collapse_floor` an interior vertex 4.4e-4
+    below the top side moved onto it (the energy fell all the way), its triangle's area
+    rounded to zero at iteration 20, and the flips after it left duplicate triangles."""
+    k = int(round(4 * np.sqrt(10_000))) // 4
+    b = _sides(k)
+    pts = np.concatenate([b, np.random.default_rng(0).random((10_000 - len(b), 2))])
+    start = dm.Mesh.from_arrays(pts, scipy.spatial.Delaunay(pts).simplices, domain=SQ)
+    sol = dm.optimize(
+        start, "odt", "lbfgs", domain=SQ, boundary="slide", warm_start=0, max_steps=30
+    )
+    assert (sol.history["n_inverted"] == 0).all()
+    assert dm.check_mesh(sol.mesh) == []
+    # the vertex that collapsed stays clear of the side: its triangle keeps the floor
+    p = np.asarray(sol.mesh.points)
+    near = np.flatnonzero(
+        (np.asarray(sol.mesh.vertex_kind) == K.INTERIOR) & (np.abs(p[:, 0] - 0.4462) < 2e-3)
+    )
+    assert (1.0 - p[near, 1]).min() > 1e-5
