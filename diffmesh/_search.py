@@ -1,8 +1,9 @@
 """The line search of the fixed-point methods: cut to validity, flip, backtrack.
 
 A step never leaves an inverted triangle, nor one on the boundary thinner than
-`collapse_floor` allows: it is limited by `max_feasible_step` (times a safety factor), and vertices whose triangles would block half a step are slowed, or
-wait (`hold_blocking`); then it is halved until the energy of the flipped mesh does not
+`collapse_floor` allows: it is limited by `max_feasible_step` (times a safety factor),
+and vertices whose triangles would block half a step are slowed, or wait
+(`hold_blocking`); then it is halved until the energy of the flipped mesh does not
 increase.
 """
 
@@ -22,10 +23,11 @@ def hold_blocking(
     """`(d with the blocking vertices slowed or held, largest feasible step of it)`.
 
     A triangle blocks when it would invert (or, with `floor`, become thinner than it
-    allows: `collapse_floor`) before `fraction` of the step (times `safety`). For `scale_rounds` rounds the vertices of every blocking triangle are
-    slowed, each by the smallest factor among its blocking triangles, so that the
-    triangle alone would block only at twice `fraction`; after that, the vertices of
-    triangles still blocking are held (zero step). Repeated, because changing a vertex's
+    allows: `collapse_floor`) before `fraction` of the step (times `safety`). For
+    `scale_rounds` rounds the vertices of every blocking triangle are slowed, each by the
+    smallest factor among its blocking triangles, so that the triangle alone would block
+    only at twice `fraction`; after that, the vertices of triangles still blocking are
+    held (zero step). Repeated, because changing a vertex's
     step changes the relative motion of its neighbours' triangles (measured: a graded
     start with a vertex 1e-8 from the boundary stalled the ODT fixed point after one
     round); the factors only shrink, and a triangle with all its vertices held cannot

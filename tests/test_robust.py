@@ -226,10 +226,6 @@ def test_default_warm_start_only_for_isotropic_odt():
     # (an optimize here compiled the CVT L-BFGS loop once more, 40 s of CI)
 
 
-def _doubled_area(p):
-    return (p[1, 0] - p[0, 0]) * (p[2, 1] - p[0, 1]) - (p[1, 1] - p[0, 1]) * (p[2, 0] - p[0, 0])
-
-
 def _first_below(p, d, floor, smax=2.0, k=200_001):
     """Brute force: the first s on a fine grid where the doubled area of `p + s d`
     falls below `floor` (or, when it starts below, below its start)."""
