@@ -25,6 +25,7 @@ from ._density import (
     DensityFunction as DensityFunction,
     GaussianBumps as GaussianBumps,
     GridDensity as GridDensity,
+    LogGaussianBumps as LogGaussianBumps,
     TanhFront as TanhFront,
     Uniform as Uniform,
     as_density as as_density,

@@ -62,6 +62,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
+from ._boundary import trace_targets
 from ._energy._base import AbstractEnergy
 from ._geometry import signed_areas
 from ._mesh import Mesh, VertexKind, is_padding
@@ -542,6 +543,7 @@ def optimized_points(
     linear_atol: float = 0.0,
     linear_max_steps: int = 10_000,
     forcing: float = 1e-2,
+    boundary: str = "hold",
     full_output: bool = False,
 ):
     """Minimise `energy` over the interior vertices at the connectivity of `mesh`,
@@ -577,10 +579,22 @@ def optimized_points(
       derivative solve that needs more raises with a message naming this option, or
       gives NaN with `EQX_ON_ERROR=nan`).
     - `forcing`: the forward Newton steps' CG relative residual (in (0, 1)).
+    - `boundary`: where the boundary vertices are while the interior is minimised.
+      `"hold"` (the default): where `mesh` has them, so the derivative sees the
+      boundary only through `mesh.points`. `"trace"`: the sliding vertices first go to
+      `trace_targets(mesh, energy.rho)`, where `optimize`'s default
+      `boundary="trace"` puts them, and the derivative includes their response to the
+      density's parameters (the targets are a differentiable function of $\\rho$; the
+      vertices' order along each segment is held, as the loop holds it). On a mesh
+      `optimize` optimised with its default boundary the forward points are the same
+      as with `"hold"` (the sliding vertices are already at their targets); the
+      derivative with respect to $\\rho$ then is that of the loop's fixed point, whose
+      boundary moves with $\\rho$.
     - `full_output`: return an `ImplicitSolution` (points, `result`, `n_steps`, `n_hvp`)
       instead of raising when the forward solve fails.
 
-    **Returns:** `(n_points, 2)` optimised positions (boundary vertices unchanged), or
+    **Returns:** `(n_points, 2)` optimised positions (boundary vertices unchanged, or at
+    their trace targets with `boundary="trace"`), or
     the `ImplicitSolution` with `full_output=True`. A forward solve that fails raises
     (`max_steps` reached, or no decrease) unless `full_output=True`.
     """
@@ -597,12 +611,18 @@ def optimized_points(
     _check("forcing", forcing, low=0.0, high=1.0, open_low=True)
     if not isinstance(full_output, bool):
         raise ValueError(f"`full_output` must be a bool, got {full_output!r}.")
+    if boundary not in ("hold", "trace"):
+        raise ValueError(f"`boundary` must be 'hold' or 'trace', got {boundary!r}.")
     free = _free_index(mesh)
+    # the probes read positions on the host: from the given mesh, whose points are
+    # concrete (the traced targets are not, under a derivative with respect to rho)
+    pr = probes(mesh, free) if free.size else None
+    if boundary == "trace":
+        mesh = mesh.with_points(trace_targets(mesh, energy.rho))
     if free.size == 0:
         zero = jnp.zeros((), jnp.int32)
         sol = ImplicitSolution(mesh.points, optx.RESULTS.successful, zero, zero)
         return sol if full_output else sol.points
-    pr = probes(mesh, free)
     opts = dict(
         rtol=float(rtol),
         atol=float(atol),

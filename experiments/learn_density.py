@@ -117,14 +117,38 @@ def _adam(theta, grad, state, lr, b1=0.9, b2=0.999, eps=1e-12):
 
 def _bumps(amplitudes, bounds, g: int, floor: float):
     """$\\rho_\\theta$: `GaussianBumps` on a $g\\times g$ grid of centres over `bounds`."""
+    centers, width = _lattice(bounds, g)
+    return dm.GaussianBumps(centers, width, amplitudes, base=floor)
+
+
+def _lattice(bounds, g: int):
     x0, y0, x1, y1 = bounds
     xs, ys = np.linspace(x0, x1, g), np.linspace(y0, y1, g)
-    centers = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
-    return dm.GaussianBumps(centers, (x1 - x0) / (g - 1), amplitudes, base=floor)
+    return np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2), (x1 - x0) / (g - 1)
+
+
+def _density(theta, p: dict, bounds):
+    """$\\rho_\\theta$ of the configured `parametrization`: `"log"`, $\\log\\rho_\\theta =
+    \\sum_k \\theta_k \\phi_k$ (`LogGaussianBumps`), or `"amplitude"`, $\\rho_\\theta = b +
+    \\sum_k e^{\\theta_k}\\phi_k$ (`GaussianBumps`, the first version)."""
+    g = int(p["grid"])
+    if p.get("parametrization", "log") == "log":
+        centers, width = _lattice(bounds, g)
+        return dm.LogGaussianBumps(centers, width, theta)
+    return _bumps(jnp.exp(theta), bounds, g, float(p["floor"]))
 
 
 def learn(p: dict, domain, f, bounds) -> dict:
-    """Adam on $\\theta$ with $\\nabla_\\theta Q$ through the implicit derivative."""
+    """Descent on $\\theta$ with $\\nabla_\\theta Q$ through the implicit derivative.
+
+    `optimizer`: `"gd"` (the default), normalised gradient steps $\\theta \\leftarrow
+    \\theta - \\eta\\, g/\\|g\\|_\\infty$ kept only when $Q$ decreases (otherwise
+    $\\eta$ halves and the step is retried from the best $\\theta$ and its mesh); or
+    `"adam"` (the first version: Adam at a constant rate `lr`). Adam normalises each
+    coordinate by its own gradient history, so coordinates with small, same-signed
+    gradients all move at the full rate: measured with the amplitude parametrisation,
+    the 36 interior amplitudes moved together to $e^{-3.6}$ in 16 steps, whatever
+    their position."""
     g = int(p["grid"])
     qd = int(p["quad_degree"])
     theta = np.zeros(g * g)
@@ -132,17 +156,22 @@ def learn(p: dict, domain, f, bounds) -> dict:
     mesh = dm.initial_mesh(domain, int(p["n_learn"]), kind=p["start"], seed=int(p["learn_seed"]))
 
     def loss(th, mesh):
-        energy = dm.ODTEnergy(rho=_bumps(jnp.exp(th), bounds, g, float(p["floor"])))
+        energy = dm.ODTEnergy(rho=_density(th, p, bounds))
         pts = dm.optimized_points(
-            mesh, energy, rtol=float(p["polish_rtol"]), max_steps=int(p["polish_max_steps"])
+            mesh,
+            energy,
+            rtol=float(p["polish_rtol"]),
+            max_steps=int(p["polish_max_steps"]),
+            boundary=p.get("boundary", "trace"),
         )
         return dm.interpolation_error(mesh.with_points(pts), f, 1, quad_degree=qd)
 
     value_and_grad = jax.value_and_grad(loss)
     history, best = [], (np.inf, theta)
+    lr, best_grad, best_mesh = float(p["lr"]), None, mesh
     t0 = time.perf_counter()
     for k in range(int(p["outer_steps"])):
-        rho = _bumps(np.exp(theta), bounds, g, float(p["floor"]))
+        rho = _density(jnp.asarray(theta), p, bounds)
         sol = _loop(mesh, dm.ODTEnergy(rho=rho), domain, p["learn_max_steps"])
         mesh = sol.mesh
         # the implicit derivative exists only where the frozen-connectivity Hessian is
@@ -174,11 +203,24 @@ def learn(p: dict, domain, f, bounds) -> dict:
             file=sys.stderr,
             flush=True,
         )
-        if skipped:
+        if p.get("optimizer", "gd") == "adam":
+            if skipped:
+                continue
+            if q < best[0]:
+                best = (q, theta.copy())
+            theta, state = _adam(theta, grad, state, float(p["lr"]))
             continue
-        if q < best[0]:
-            best = (q, theta.copy())
-        theta, state = _adam(theta, grad, state, float(p["lr"]))
+        history[-1]["lr"] = lr
+        if not skipped and q < best[0]:
+            best, best_grad, best_mesh = (q, theta.copy()), grad, mesh
+            history[-1]["accepted"] = True
+        else:
+            history[-1]["accepted"] = False
+            lr *= 0.5
+            mesh = best_mesh
+        if best_grad is None:
+            break  # the first step had no derivative: nothing to descend along
+        theta = best[1] - lr * best_grad / max(float(np.max(np.abs(best_grad))), 1e-300)
     return {
         "theta": best[1],
         "best_Q": best[0],
@@ -203,9 +245,7 @@ def run(p: dict) -> dict:
     variants = {
         "a_uniform": dm.ODTEnergy(),
         "b_metric": dm.ODTEnergy(rho=dm.DensityFunction(lambda x: jnp.sqrt(det(x)))),
-        "c_learned": dm.ODTEnergy(
-            rho=_bumps(np.exp(learned["theta"]), bounds, int(p["grid"]), float(p["floor"]))
-        ),
+        "c_learned": dm.ODTEnergy(rho=_density(jnp.asarray(learned["theta"]), p, bounds)),
         "d_odt_u_f": dm.ODTEnergy(u=f),
         "e_trace": dm.ODTEnergy(rho=dm.DensityFunction(trace)),
     }
@@ -247,7 +287,15 @@ def run(p: dict) -> dict:
         "function": f"exp(|x|^2 / {float(p['scale']):g}) on [-{half:g}, {half:g}]^2",
         "grid": int(p["grid"]),
         "n_parameters": int(p["grid"]) ** 2,
-        "density": "GaussianBumps: exp(theta_k) on a grid x grid lattice of centres, width = spacing",
+        "density": (
+            "LogGaussianBumps: log rho = sum_k theta_k phi_k"
+            if p.get("parametrization", "log") == "log"
+            else "GaussianBumps: rho = floor + sum_k exp(theta_k) phi_k"
+        )
+        + " (phi_k Gaussians on a grid x grid lattice of centres, width = spacing)",
+        "parametrization": p.get("parametrization", "log"),
+        "optimizer": p.get("optimizer", "gd"),
+        "boundary": p.get("boundary", "trace"),
         "bound_constant": BOUND_CONSTANT,
         "bound_integral_det_quarter": integral,
         "bound_NT_Q": BOUND_CONSTANT * integral**2,

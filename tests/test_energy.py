@@ -577,6 +577,27 @@ def test_grid_density_is_bilinear_and_differentiable_in_its_values():
     assert np.count_nonzero(w) == 4 and w.min() >= 0 and w.sum() == pytest.approx(1.0)
 
 
+def test_log_gaussian_bumps_against_a_direct_sum():
+    """`LogGaussianBumps` against NumPy's $\\exp(b + \\sum_k a_k e^{-|x-m_k|^2/2s_k^2})$:
+    positive for negative coefficients, batched over any leading shape, its coefficient
+    derivative is $\\rho\\,\\phi_k$, and $b \\to b + \\log c$ scales it by $c$."""
+    rng = np.random.default_rng(3)
+    m, s, a = rng.uniform(0, 1, (4, 2)), rng.uniform(0.1, 0.4, 4), rng.normal(0, 3, 4)
+    a[0] = -8.0
+    x = rng.uniform(-0.5, 1.5, (6, 5, 2))
+    phi = np.exp(-np.sum((x[..., None, :] - m) ** 2, -1) / (2 * s**2))
+    expected = np.exp(0.3 + phi @ a)
+    rho = dm.LogGaussianBumps(m, s, a, base=0.3)
+    np.testing.assert_allclose(np.asarray(rho(x)), expected, rtol=1e-13)
+    assert np.all(np.asarray(rho(x)) > 0)
+    coef = jax.grad(lambda c: dm.LogGaussianBumps(m, s, c, 0.3)(jnp.asarray(x[2, 1])))(
+        jnp.asarray(a)
+    )
+    np.testing.assert_allclose(np.asarray(coef), expected[2, 1] * phi[2, 1], rtol=1e-12)
+    scaled = dm.LogGaussianBumps(m, s, a, base=0.3 + np.log(7.0))
+    np.testing.assert_allclose(np.asarray(scaled(x)), 7.0 * expected, rtol=1e-13)
+
+
 # --------------------------------------------------------------------------------------
 # Bad input, jit, vmap
 # --------------------------------------------------------------------------------------

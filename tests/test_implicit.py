@@ -94,6 +94,44 @@ def test_odt_density_derivative_matches_resolve_differences(small_mesh):
     _compare(jac, _resolve_fd(final, energy, a0, h), rel=1e-4)
 
 
+def test_trace_boundary_moves_with_the_density_and_its_derivative_says_so(small_mesh):
+    """`boundary="trace"`: the sliding vertices go to `trace_targets(mesh, rho)` before
+    the interior is minimised. On a mesh `optimize` optimised (default boundary, the
+    trace) they are already there, so the forward points are `"hold"`'s; the derivative
+    adds the boundary's response to rho, checked against central differences of
+    re-solving, and it differs from `"hold"`'s by far more than that check's error."""
+    a0, h = 3.0, 1e-4
+
+    def energy(a):
+        return dm.ODTEnergy(rho=dm.GaussianBumps([[0.15, 0.6]], [0.2], [a]))
+
+    final = dm.optimize(small_mesh, energy(a0), max_steps=300).mesh
+    sliding = np.asarray(final.vertex_kind) == K.SLIDING
+    assert sliding.sum() >= 8
+    held = dm.optimized_points(final, energy(a0), **RESOLVE)
+    traced = dm.optimized_points(final, energy(a0), boundary="trace", **RESOLVE)
+    np.testing.assert_allclose(np.asarray(traced), np.asarray(held), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(
+        np.asarray(traced)[sliding], np.asarray(final.points)[sliding], rtol=0, atol=1e-12
+    )
+
+    final = final.with_points(traced)
+
+    def solve(a, boundary):
+        return dm.optimized_points(final, energy(a), boundary=boundary)
+
+    _, jac = jax.jvp(lambda a: solve(a, "trace"), (a0,), (1.0,))
+    _, jac_hold = jax.jvp(lambda a: solve(a, "hold"), (a0,), (1.0,))
+    plus = dm.optimized_points(final, energy(a0 + h), boundary="trace", **RESOLVE)
+    minus = dm.optimized_points(final, energy(a0 - h), boundary="trace", **RESOLVE)
+    fd = (np.asarray(plus) - np.asarray(minus)) / (2 * h)
+    _compare(jac, fd, rel=1e-4)
+    jac, jac_hold = np.asarray(jac), np.asarray(jac_hold)
+    assert np.abs(jac[sliding]).max() > 0.1 * np.abs(jac).max()  # the boundary moves
+    assert np.all(jac_hold[sliding] == 0)
+    assert np.abs(jac - jac_hold).max() > 1e3 * np.abs(jac - fd).max()
+
+
 @pytest.mark.slow
 def test_cvt_density_derivative_matches_resolve_differences(small_mesh):
     """Slow: compiling the CVT energy's Hessian-vector product takes minutes on one
@@ -225,6 +263,7 @@ def test_forward_failure_raises_or_returns_its_result(small_mesh):
         ({"forcing": 0.0}, "forcing"),
         ({"forcing": 1.0}, "forcing"),
         ({"full_output": 1}, "full_output"),
+        ({"boundary": "slide"}, "boundary"),
     ],
 )
 def test_bad_arguments(small_mesh, kwargs, match):
