@@ -90,8 +90,9 @@ class Safeguarded(AbstractMethod):
     `rule`: `"lbfgs"` (two-loop recursion, `memory` pairs, $H_0 = \\gamma\\,
     \\mathrm{diag}(h)$ with $\\gamma = s\\cdot y / (y\\cdot \\mathrm{diag}(h)\\, y)$ of the
     newest pair, clipped to $[0.1, 10]$), `"nonlinear-cg"` (preconditioned Polak–Ribière+,
-    restarted when not a descent direction) or `"gradient-descent"` ($-\\mathrm{diag}(h)\\,
-    g$).
+    restarted when not a descent direction; for CVT its $\\beta$ is 0 at every step, so it
+    takes Lloyd's steps: benchmarks/README.md, "Quality from random starts") or
+    `"gradient-descent"` ($-\\mathrm{diag}(h)\\, g$).
     """
 
     search: FeasibleBacktracking
