@@ -58,23 +58,35 @@ import jax.numpy as jnp
 import diffmesh as dm
 
 n, grid, steps, repeats, fd, alt = (int(a) for a in sys.argv[1:7])
-cache = sys.argv[7]
+cache, density = sys.argv[7], sys.argv[8]
 rng = np.random.default_rng(0)
-theta0 = jnp.asarray(0.5 * rng.standard_normal((grid, grid)))
-theta1 = theta0 + 0.01 * jnp.asarray(rng.standard_normal((grid, grid)))
+shape = (grid, grid) if density == "bumps" else (10,)
+theta0 = jnp.asarray(0.5 * rng.standard_normal(shape))
+theta1 = theta0 + 0.01 * jnp.asarray(rng.standard_normal(shape))
 f = lambda x: jnp.sin(3 * x[..., 0]) * jnp.cos(2 * x[..., 1])
 
 c = np.linspace(0.1, 0.9, grid)
 centers = np.stack(np.meshgrid(c, c), -1).reshape(-1, 2)
 
+class LogCubic(dm.AbstractDensity):
+    # log rho a cubic polynomial in (x, y): 10 coefficients, one exp per point
+    c: jax.Array
+    def __call__(self, x):
+        X, Y = x[..., 0] - 0.5, x[..., 1] - 0.5
+        terms = [X**i * Y**j for i in range(4) for j in range(4 - i)]
+        return jnp.exp(sum(ci * t for ci, t in zip(self.c, terms)))
+
 def energy(th):
-    return dm.ODTEnergy(rho=dm.GaussianBumps(centers, 0.12, jnp.exp(th).reshape(-1)))
+    if density == "bumps":
+        return dm.ODTEnergy(rho=dm.GaussianBumps(centers, 0.12, jnp.exp(th).reshape(-1)))
+    return dm.ODTEnergy(rho=LogCubic(th))
 
 def rss():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # GiB (ru_maxrss: KiB)
 
 import os, pickle
-saved = os.path.join(cache, f"start_{n}_{grid}_{steps}.pkl") if cache != "-" else None
+tag = f"{grid}" if density == "bumps" else density
+saved = os.path.join(cache, f"start_{n}_{tag}_{steps}.pkl") if cache != "-" else None
 t0 = time.perf_counter()
 if saved and os.path.exists(saved):
     with open(saved, "rb") as fh:
@@ -90,7 +102,7 @@ else:
         with open(saved, "wb") as fh:
             pickle.dump((mesh, setup), fh)
 row = dict(n=n, n_points=mesh.n_points, n_free=int(np.sum(np.asarray(mesh.vertex_kind) == 0)),
-           n_params=grid * grid, **setup, rss_before_gib=rss())
+           n_params=int(np.size(theta0)), density=density, **setup, rss_before_gib=rss())
 
 def timed(fn):
     t = time.perf_counter()
@@ -174,7 +186,7 @@ print("ROW " + json.dumps(row), flush=True)
 def run_child(n, args):
     cmd = [sys.executable, "-c", CHILD, str(n), str(args.grid), str(args.steps)]
     cmd += [str(args.repeats), str(int(n in args.fd_sizes)), str(int(args.alternative))]
-    cmd += [args.start_cache or "-"]
+    cmd += [args.start_cache or "-", args.density]
     out = subprocess.run(cmd, capture_output=True, text=True)
     rows = [ln[4:] for ln in out.stdout.splitlines() if ln.startswith("ROW ")]
     if out.returncode != 0 or not rows:
@@ -187,6 +199,13 @@ def main():
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000, 20000, 100000])
     ap.add_argument("--fd-sizes", type=int, nargs="*", default=[1000, 10000])
     ap.add_argument("--grid", type=int, default=5, help="density grid side (grid^2 parameters)")
+    ap.add_argument(
+        "--density",
+        choices=["bumps", "logcubic"],
+        default="bumps",
+        help="rho_theta: grid^2 Gaussian bumps, or log rho a cubic in (x, y) (10 parameters)",
+    )
+    ap.add_argument("--append", action="store_true", help="add rows to the results file")
     ap.add_argument("--steps", type=int, default=1000, help="optimize steps for the start")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--alternative", action="store_true", help="also time optx.LBFGS")
@@ -205,20 +224,25 @@ def main():
             return write_readme(json.load(fh))
     if args.smoke:
         args.sizes, args.fd_sizes, args.steps, args.repeats = [500], [500], 50, 1
+    kept, runs = [], []
+    if args.append:
+        with open(path) as fh:
+            old = json.load(fh)
+        kept, runs = old["rows"], old.get("runs", [old["meta"]])
     rows = []
     for n in args.sizes:
         row = run_child(n, args)
         print(json.dumps(row), flush=True)
         rows.append(row)
         if not args.smoke:  # after every size: a long run keeps the sizes it finished
-            _write(path, rows, args)
-    doc = _doc(rows, args)
+            _write(path, kept + rows, args, runs)
+    doc = _doc(kept + rows, args, runs)
     print(table(doc))
     if args.readme and not args.smoke:
         write_readme(doc)
 
 
-def _doc(rows, args) -> dict:
+def _doc(rows, args, runs=()) -> dict:
     import jax
 
     affinity = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
@@ -235,15 +259,18 @@ def _doc(rows, args) -> dict:
         "grid": args.grid,
         "command": "python benchmarks/bench_implicit.py " + " ".join(sys.argv[1:]),
     }
-    return {"meta": meta, "rows": rows}
+    return {"meta": meta, "runs": [*runs, meta], "rows": rows}
 
 
-def _write(path, rows, args) -> dict:
+def _write(path, rows, args, runs=()) -> dict:
     from diffmesh.io import write_text_atomic
 
-    doc = _doc(rows, args)
+    doc = _doc(rows, args, runs)
     write_text_atomic(path, json.dumps(doc, indent=2) + "\n")
     return doc
+
+
+_DENSITY = {"bumps": "bumps", "logcubic": "log-cubic"}
 
 
 def _fd(r, name):
@@ -253,17 +280,20 @@ def _fd(r, name):
 
 def table(doc: dict) -> str:
     """The README table of a results file (benchmarks/README.md, "implicit" markers)."""
-    meta = doc["meta"]
-    cores = meta.get("affinity")
-    where = (
-        f"{len(cores)} core{'s' if len(cores) != 1 else ''} (affinity {cores})"
-        if cores is not None
-        else f"{meta['cpus']} CPUs"
-    )
-    lines = [
-        f"Measured {meta['date']} on {where} of {meta['cpus']} ({meta['machine']}), "
-        f"{meta['backend']}, float64, jax {meta['jax']}; medians of {meta['repeats']}; "
-        f"`{meta['command']}`.",
+    lines = []
+    for meta in doc.get("runs", [doc["meta"]]):
+        cores = meta.get("affinity")
+        where = (
+            f"{len(cores)} core{'s' if len(cores) != 1 else ''} (affinity {cores})"
+            if cores is not None
+            else f"{meta['cpus']} CPUs"
+        )
+        lines.append(
+            f"Measured {meta['date']} on {where} of {meta['cpus']} ({meta['machine']}), "
+            f"{meta['backend']}, float64, jax {meta['jax']}; medians of {meta['repeats']}; "
+            f"`{meta['command']}`."
+        )
+    lines += [
         "",
         "| N | interior | θ | forward (s) | Newton steps / HVPs | warm (s) | steps / HVPs | "
         "forward + reverse (s) | reverse (s) | compile fwd / fwd+rev (s) | peak RSS (GiB) | "
@@ -272,7 +302,8 @@ def table(doc: dict) -> str:
     ]
     for r in doc["rows"]:
         lines.append(
-            f"| {r['n_points']:,} | {r['n_free']:,} | {r['n_params']} | {r['forward_s']:.2f} | "
+            f"| {r['n_points']:,} | {r['n_free']:,} | {r['n_params']} "
+            f"({_DENSITY[r.get('density', 'bumps')]}) | {r['forward_s']:.2f} | "
             f"{r['forward_steps']} / {r['forward_hvp']} | {r['warm_s']:.2f} | "
             f"{r['warm_steps']} / {r['warm_hvp']} | {r['total_s']:.2f} | "
             f"{r['reverse_s']:.2f} | {r['forward_compile_s']:.1f} / {r['total_compile_s']:.1f} | "

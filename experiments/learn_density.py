@@ -7,20 +7,29 @@ strongly: here $f = \\exp(\\|x\\|^2/s)$ on $[-h, h]^2$ (``000_6d9cd82716772d5f.t
 "Generalization", $s = 10$, $h = 5$), where $\\det\\nabla^2 f$ grows by a factor
 $e^{10}\\cdot 11$ from the centre to the corners.
 
-$\\rho_\\theta = b + \\sum_k e^{\\theta_k}\\exp(-\\|x - m_k\\|^2/(2s^2))$, a `GaussianBumps` with
-$g\\times g$ centres $m_k$ on a grid over $\\Omega$, width $s$ the grid spacing and a small
-floor $b$: $g^2$ parameters (64 for $g = 8$). Smooth on purpose: a `GridDensity`
-(bilinear, the first choice tried) has kinks on its grid lines, so the quadrature energy's
-gradient jumps when a quadrature point crosses one; after three outer steps (N = 500)
-the loop stalled at $|\\nabla E|_\\infty \\approx 10^{-3}$ with the frozen-connectivity
-Hessian indefinite (two negative eigenvalues, $-3.9\\cdot10^{-3}$ against a largest
-$1.65$), where the implicit derivative does not exist. One outer
-step: the loop (`dm.optimize`, flips included) re-optimises the mesh for
-$\\rho_\\theta$ from the previous mesh; `dm.optimized_points` polishes it at that
-connectivity; $\\nabla_\\theta Q$ comes from the implicit function theorem through
-`optimized_points` (the frozen-connectivity derivative: flips are measure-zero events);
-Adam updates $\\theta$. The learned density is resolution independent, so it is learned
-at one $N$ and then used, unchanged, at every $N$ of the comparison.
+$\\log\\rho_\\theta = \\sum_k \\theta_k\\exp(-\\|x - m_k\\|^2/(2s^2))$, a
+`LogGaussianBumps` with $g\\times g$ centres $m_k$ on a grid over $\\Omega$ and width $s$
+the grid spacing: $g^2$ parameters (64 for $g = 8$), $\\theta = 0$ (uniform) to start.
+Smooth on purpose: a `GridDensity` (bilinear, the first choice tried) has kinks on its
+grid lines, so the quadrature energy's gradient jumps when a quadrature point crosses
+one; after three outer steps (N = 500) the loop stalled at $|\\nabla E|_\\infty \\approx
+10^{-3}$ with the frozen-connectivity Hessian indefinite (two negative eigenvalues,
+$-3.9\\cdot10^{-3}$ against a largest $1.65$), where the implicit derivative does not
+exist. One outer step: the loop (`dm.optimize`, flips included, its default boundary
+trace) re-optimises the mesh for $\\rho_\\theta$ from the previous mesh;
+`dm.optimized_points(..., boundary="trace")` polishes it at that connectivity, with the
+sliding vertices where the loop's boundary model puts them for $\\rho_\\theta$;
+$\\nabla_\\theta Q$ comes from the implicit function theorem through it (the
+frozen-connectivity derivative: flips are measure-zero events) and through the boundary
+model; a normalised gradient step updates $\\theta$ (see `learn`). The learned density
+is resolution independent, so it is learned at one $N$ and then used, unchanged, at
+every $N$ of the comparison.
+
+The second version differs from the first (2026-12-17: $\\rho_\\theta = b + \\sum_k
+e^{\\theta_k}\\phi_k$ with a floor $b$, Adam at a constant rate, the boundary held in
+the derivative; `parametrization: amplitude`, `optimizer: adam`, `boundary: hold`,
+`outer_steps: 16`, `lr: 0.5` in the config reproduce it) in all three;
+experiments/README.md has both results and what is known of which change mattered.
 
 Compared, from the same random starts (seeds not used for learning), with the same
 loop and options:

@@ -342,13 +342,15 @@ def fig_learn_density(smoke, force):
     lo, hi = min(learned.min(), metric.min()), max(learned.max(), metric.max())
     ax = axes[2]
     im = ax.imshow(learned, origin="lower", vmin=lo, vmax=hi, cmap="viridis")
-    ax.set_title(f"learned log ρ ({r['n_parameters']} Gaussians)")
+    where = "in log ρ" if r.get("parametrization", "amplitude") == "log" else "in ρ"
+    ax.set_title(f"learned log ρ ({r['n_parameters']} Gaussians {where})")
     ax.contour(metric, colors="w", linewidths=0.8, levels=6)
     fig.colorbar(im, ax=ax, fraction=0.046)
     ax = axes[3]
     hist = r["learning"]["history"]
     ax.plot([h["step"] for h in hist], [h["Q"] for h in hist], "o-", ms=3)
-    ax.set_xlabel("outer step (Adam)")
+    how = {"gd": "normalised gradient steps", "adam": "Adam"}[r.get("optimizer", "adam")]
+    ax.set_xlabel(f"outer step ({how})")
     ax.set_ylabel(f"Q at N = {r['learning']['n_learn']}")
     ax.set_title("learning curve (white contours on the left: log ρ_b)")
     fig.tight_layout()
