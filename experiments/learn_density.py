@@ -156,8 +156,8 @@ def learn(p: dict, domain, f, bounds) -> dict:
     `"adam"` (the first version: Adam at a constant rate `lr`). Adam normalises each
     coordinate by its own gradient history, so coordinates with small, same-signed
     gradients all move at the full rate: measured with the amplitude parametrisation,
-    the 36 interior amplitudes moved together to $e^{-3.6}$ in 16 steps, whatever
-    their position."""
+    25 of the 36 interior amplitudes ended within 0.3 of $e^{-3.65}$ after 16 steps,
+    whatever their position (experiments/README.md)."""
     g = int(p["grid"])
     qd = int(p["quad_degree"])
     theta = np.zeros(g * g)
