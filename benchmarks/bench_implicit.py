@@ -102,7 +102,9 @@ else:
         with open(saved, "wb") as fh:
             pickle.dump((mesh, setup), fh)
 row = dict(n=n, n_points=mesh.n_points, n_free=int(np.sum(np.asarray(mesh.vertex_kind) == 0)),
-           n_params=int(np.size(theta0)), density=density, **setup, rss_before_gib=rss())
+           n_params=int(np.size(theta0)), density=density,
+           hessian="assembled" if getattr(dm.ODTEnergy, "sum_of_triangles", False) else "products",
+           **setup, rss_before_gib=rss())
 
 def timed(fn):
     t = time.perf_counter()
@@ -295,15 +297,17 @@ def table(doc: dict) -> str:
         )
     lines += [
         "",
-        "| N | interior | θ | forward (s) | Newton steps / HVPs | warm (s) | steps / HVPs | "
+        "| N | interior | θ | Hessian | forward (s) | Newton steps / HVPs | warm (s) | "
+        "steps / HVPs | "
         "forward + reverse (s) | reverse (s) | compile fwd / fwd+rev (s) | peak RSS (GiB) | "
         "RSS before (GiB) | FD rel. err. (gradient dir.) | FD rel. err. (largest) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in doc["rows"]:
         lines.append(
             f"| {r['n_points']:,} | {r['n_free']:,} | {r['n_params']} "
-            f"({_DENSITY[r.get('density', 'bumps')]}) | {r['forward_s']:.2f} | "
+            f"({_DENSITY[r.get('density', 'bumps')]}) | {r.get('hessian', 'products')} | "
+            f"{r['forward_s']:.2f} | "
             f"{r['forward_steps']} / {r['forward_hvp']} | {r['warm_s']:.2f} | "
             f"{r['warm_steps']} / {r['warm_hvp']} | {r['total_s']:.2f} | "
             f"{r['reverse_s']:.2f} | {r['forward_compile_s']:.1f} / {r['total_compile_s']:.1f} | "

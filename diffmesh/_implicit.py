@@ -11,12 +11,20 @@ convex function) and to the boundary points, without differentiating the iterati
 Only interior vertices are unknowns (the boundary is held), which keeps the Hessian
 non-singular.
 
-Nothing here forms the Hessian (dense, it is $4 N^2$ numbers: 12 GB at $N = 2\\cdot
-10^4$). Both solves use only Hessian-vector products (`jax.linearize` of the gradient)
-and one preconditioner, `preconditioner`, rebuilt at each linearisation:
+Nothing here forms the dense Hessian ($4 N^2$ numbers: 12 GB at $N = 2\\cdot 10^4$).
+For an energy that is a sum of per-triangle terms (`AbstractEnergy.sum_of_triangles`:
+ODT) both solves use the Hessian assembled from the triangles' $6\\times 6$ blocks
+(`element_hessian`: `jax.hessian` of `element_energy`, vmapped, at each linearisation;
+$36 N_T$ numbers), whose products are a gather, a contraction and a scatter. Measured at
+N = 1e5 with a 10-parameter density (benchmarks/README.md): forward + reverse 26.6 s
+against 115 s with autodiff's products, which cost 0.28 s each there (12 quadrature
+points per triangle, forward over reverse). Other energies (the fan CVT, whose terms
+reach the neighbours' circumcentres) use Hessian-vector products (`jax.linearize` of the
+gradient). Either way one preconditioner, `preconditioner`, is rebuilt at each
+linearisation:
 
-- `block_jacobi`: the exact $2\\times 2$ diagonal blocks $\\nabla^2_{p_i p_i} E$, read
-  from $2C$ products with the probes $\\sum_{c(i) = c} e_{i,k}$ of a colouring $c$ of the
+- `block_jacobi`: the exact $2\\times 2$ diagonal blocks $\\nabla^2_{p_i p_i} E$ (summed
+  from the element blocks when assembled), otherwise read from $2C$ products with the probes $\\sum_{c(i) = c} e_{i,k}$ of a colouring $c$ of the
   vertices in which no two neighbours share a colour (`vertex_colouring`; the ODT and
   fan-CVT energies are sums over triangles, so $\\nabla^2_{p_i p_j} E = 0$ unless $p_i,
   p_j$ share one, and a probe's product holds each of its vertices' block column
@@ -219,12 +227,7 @@ def block_jacobi(mv: Callable, colour, n_colours, like) -> Array:
         return acc.at[:, :, k].add(jnp.where(mask[:, None], out, 0.0))
 
     blocks = jax.lax.fori_loop(0, 2 * n_colours, column, jnp.zeros((n, 2, 2), like.dtype))
-    blocks = 0.5 * (blocks + jnp.swapaxes(blocks, 1, 2))
-    lam, vec = jnp.linalg.eigh(blocks)
-    lam = jnp.abs(lam)
-    floor = jnp.maximum(1e-12 * jnp.max(lam), jnp.finfo(like.dtype).tiny)
-    inv = 1.0 / jnp.maximum(lam, floor)
-    return jnp.einsum("nik,nk,njk->nij", vec, inv, vec)
+    return _invert_blocks(blocks)
 
 
 def coarse_matrix(mv: Callable, pr: Probes, like) -> Array:
@@ -283,8 +286,65 @@ def preconditioner(mv: Callable, pr: Probes, like) -> Preconditioner:
     return Preconditioner(inv, pr.aggregate, chol)
 
 
+class ElementHessian(eqx.Module):
+    """The Hessian of a sum-of-triangles energy (`AbstractEnergy.sum_of_triangles`) over
+    the free vertices, assembled: each triangle's $6\\times 6$ block, `jax.hessian` of
+    `element_energy` at its corners (about as much work as six Hessian-vector products
+    of the whole energy), so that a product is a gather, a small contraction and a
+    scatter. Padding triangles and held vertices take no part."""
+
+    blocks: Float[Array, "t 3 2 3 2"]
+    triangles: Int[Array, "t 3"]
+    free: Int[Array, " k"]
+    n_points: int = eqx.field(static=True)
+
+    def mv(self, v):
+        full = jnp.zeros((self.n_points, 2), v.dtype).at[self.free].set(v)
+        out = jnp.einsum("tiajb,tjb->tia", self.blocks, full[self.triangles])
+        return jnp.zeros_like(full).at[self.triangles].add(out)[self.free]
+
+    def diagonal_blocks(self):
+        """The $2\\times 2$ blocks $\\nabla^2_{p_i p_i} E$ of the free vertices `(k, 2, 2)`."""
+        d = jnp.einsum("tiaib->tiab", self.blocks)
+        full = jnp.zeros((self.n_points, 2, 2), d.dtype).at[self.triangles].add(d)
+        return full[self.free]
+
+
+def element_hessian(energy: AbstractEnergy, points, mesh: Mesh, free) -> ElementHessian:
+    """`ElementHessian` of `energy` at `points` with the triangles of `mesh`."""
+    tri = mesh.triangles
+    h = jax.vmap(jax.hessian(energy.element_energy))(points[tri])
+    h = jnp.where(is_padding(tri)[:, None, None, None, None], 0.0, h)
+    return ElementHessian(h, tri, free, mesh.n_points)
+
+
+def _invert_blocks(blocks):
+    """Symmetrised inverse 2x2 blocks, eigenvalues replaced by their absolute values and
+    floored at $10^{-12}$ of the largest (positive definite even where `blocks` are not)."""
+    blocks = 0.5 * (blocks + jnp.swapaxes(blocks, 1, 2))
+    lam, vec = jnp.linalg.eigh(blocks)
+    lam = jnp.abs(lam)
+    floor = jnp.maximum(1e-12 * jnp.max(lam), jnp.finfo(blocks.dtype).tiny)
+    inv = 1.0 / jnp.maximum(lam, floor)
+    return jnp.einsum("nik,nk,njk->nij", vec, inv, vec)
+
+
+def element_preconditioner(op: ElementHessian, pr: Probes, like) -> Preconditioner:
+    """`preconditioner` with the diagonal blocks read from the assembled Hessian (no
+    probes); the coarse level from $2C'$ of its (cheap) products."""
+    inv = _invert_blocks(op.diagonal_blocks())
+    if pr.aggregate is None:
+        return Preconditioner(inv, None, None)
+    chol = jnp.linalg.cholesky(coarse_matrix(op.mv, pr, like))
+    return Preconditioner(inv, pr.aggregate, chol)
+
+
 def _n_probes(pr: Probes):
-    return 2 * pr.n_colours + (0 if pr.owner is None else 2 * pr.n_aggregate_colours)
+    return 2 * pr.n_colours + _n_coarse_probes(pr)
+
+
+def _n_coarse_probes(pr: Probes):
+    return 0 if pr.owner is None else 2 * pr.n_aggregate_colours
 
 
 def _pcg(mv, b, precond, *, rtol, atol, max_steps):
@@ -344,11 +404,18 @@ class BlockJacobiCG(lx.AbstractLinearSolver):
     rtol: float = eqx.field(static=True)
     atol: float = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
+    element: tuple | None = None
 
     def init(self, operator, options):
         del options
-        operator = lx.linearise(operator)
         like = jnp.zeros(operator.in_structure().shape, operator.in_structure().dtype)
+        if self.element is not None:
+            # the operator is the Hessian at its linearisation point: assemble it there
+            energy, mesh, free = self.element
+            points = mesh.points.at[free].set(operator.x)
+            op = element_hessian(energy, points, mesh, free)
+            return op, element_preconditioner(op, self.probes, like)
+        operator = lx.linearise(operator)
         return operator, preconditioner(operator.mv, self.probes, like)
 
     def compute(self, state, vector, options):
@@ -363,6 +430,8 @@ class BlockJacobiCG(lx.AbstractLinearSolver):
 
     def transpose(self, state, options):
         operator, inv = state
+        if isinstance(operator, ElementHessian):
+            return state, options  # symmetric
         return (operator.transpose(), inv), options
 
     def conj(self, state, options):
@@ -408,8 +477,17 @@ class NewtonCG(optx.AbstractMinimiser):
             v, g = jax.value_and_grad(value)(y)
             return g, v
 
-        g, hvp, f = jax.linearize(grad_value, y, has_aux=True)
-        precond = preconditioner(hvp, self.probes, y)
+        energy, mesh, free = args
+        if energy.sum_of_triangles:
+            f, g = jax.value_and_grad(value)(y)
+            op = element_hessian(energy, mesh.points.at[free].set(y), mesh, free)
+            hvp = op.mv
+            precond = element_preconditioner(op, self.probes, y)
+            probe_products = _n_coarse_probes(self.probes)
+        else:
+            g, hvp, f = jax.linearize(grad_value, y, has_aux=True)
+            precond = preconditioner(hvp, self.probes, y)
+            probe_products = _n_probes(self.probes)
         dx, k, _, neg = _pcg(
             hvp, -g, precond, rtol=self.forcing, atol=0.0, max_steps=self.linear_max_steps
         )
@@ -435,7 +513,7 @@ class NewtonCG(optx.AbstractMinimiser):
         move = jnp.where(accepted, alpha * dx, 0.0)
         small = jnp.all(jnp.abs(move) <= self.atol + self.rtol * jnp.abs(y))
         new = _NewtonState(
-            accepted & small, ~accepted | ~jnp.isfinite(f), state.n_hvp + k + _n_probes(self.probes)
+            accepted & small, ~accepted | ~jnp.isfinite(f), state.n_hvp + k + probe_products
         )
         aux = fn(y, args)[1]
         return y + move, new, aux
@@ -489,7 +567,16 @@ def _solve_impl(mesh, energy, free, pr: Probes, opts: dict[str, Any]):
         forcing=opts["forcing"],
         linear_max_steps=opts["linear_max_steps"],
     )
-    linear = BlockJacobiCG(pr, opts["linear_rtol"], opts["linear_atol"], opts["linear_max_steps"])
+    element = None
+    if energy.sum_of_triangles:
+        # the operator at fixed parameters: no tangent may reach the linear solver
+        frozen = jax.tree.map(
+            lambda a: jax.lax.stop_gradient(a) if eqx.is_array(a) else a, (energy, mesh)
+        )
+        element = (*frozen, free)
+    linear = BlockJacobiCG(
+        pr, opts["linear_rtol"], opts["linear_atol"], opts["linear_max_steps"], element
+    )
     sol = optx.minimise(
         _objective,
         solver,

@@ -314,6 +314,34 @@ def test_new_meshes_of_one_size_do_not_retrace(monkeypatch):
     assert eqx.debug.get_num_traces(counted) == 1
 
 
+@pytest.mark.parametrize("rho", [None, "bumps"])
+def test_assembled_hessian_equals_hessian_vector_products(small_mesh, rho):
+    """`ElementHessian` (the triangles' 6x6 blocks, what `optimized_points` uses for a
+    sum-of-triangles energy) against autodiff's Hessian-vector product of the whole
+    energy over the free vertices, and its diagonal blocks against `block_jacobi`'s probes
+    of that product. CVT is not a sum of per-triangle terms and keeps the products."""
+    energy = dm.ODTEnergy(rho=None if rho is None else _bump(3.0))
+    assert energy.sum_of_triangles and not dm.CVTEnergy().sum_of_triangles
+    free = implicit._free_index(small_mesh)
+    y = small_mesh.points[free]
+
+    def objective(y):
+        return energy(small_mesh.points.at[free].set(y), small_mesh)
+
+    op = implicit.element_hessian(energy, small_mesh.points, small_mesh, jnp.asarray(free))
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        v = jnp.asarray(rng.normal(size=y.shape))
+        hv = jax.jvp(jax.grad(objective), (y,), (v,))[1]
+        np.testing.assert_allclose(np.asarray(op.mv(v)), np.asarray(hv), rtol=1e-10, atol=1e-12)
+    colour, n_colours = implicit.vertex_colouring(small_mesh, free)
+    _, hvp = jax.linearize(jax.grad(objective), y)
+    probed = implicit.block_jacobi(hvp, jnp.asarray(colour), n_colours, y)
+    np.testing.assert_allclose(
+        np.asarray(implicit._invert_blocks(op.diagonal_blocks())), np.asarray(probed), rtol=1e-9
+    )
+
+
 def test_vertex_colouring_separates_neighbours(small_mesh):
     free = np.flatnonzero(np.asarray(small_mesh.vertex_kind) == K.INTERIOR)
     colour, n = implicit.vertex_colouring(small_mesh, free)

@@ -103,6 +103,15 @@ class AbstractEnergy(eqx.Module):
     order_invariant: ClassVar[bool] = False
     """Whether the value is independent of the vertex numbering (then `optimize` may
     renumber the vertices for memory locality)."""
+    sum_of_triangles: ClassVar[bool] = False
+    """Whether the value is $\\sum_\\tau e(\\text{corners of } \\tau)$ with
+    `element_energy` $e$ (then `optimized_points` assembles the Hessian from the
+    triangles' $6\\times 6$ blocks instead of Hessian-vector products)."""
+
+    def element_energy(self, corners: Float[Array, "3 2"]) -> Float[Array, ""]:
+        """The energy of one triangle with these corners, for an energy that is a sum of
+        such terms (`sum_of_triangles`)."""
+        raise NotImplementedError(f"{type(self).__name__} is not a sum over triangles.")
 
     @property
     def lift(self) -> AbstractConvexFunction:
@@ -203,6 +212,7 @@ class ODTEnergy(AbstractEnergy):
 
     fixed_point_method: ClassVar[str | None] = "odt-fixed-point"
     order_invariant: ClassVar[bool] = True
+    sum_of_triangles: ClassVar[bool] = True
 
     def __init__(self, u=None, rho=None, *, quad_degree: int | None = None, degree=None):
         self.u = as_convex_function(u, "u")
@@ -217,6 +227,11 @@ class ODTEnergy(AbstractEnergy):
     @energy_entry_point
     def __call__(self, points, mesh):
         return odt_energy_of_triangles(points, mesh.triangles, self.u, self.rho, self.quad_degree)
+
+    def element_energy(self, corners):
+        """$\\int_\\tau (u_I - u)\\,\\rho$ over the triangle with these `(3, 2)` corners."""
+        one = jnp.asarray([[0, 1, 2]])
+        return odt_energy_of_triangles(corners, one, self.u, self.rho, self.quad_degree)
 
     @energy_entry_point
     def update(self, mesh):
