@@ -41,24 +41,6 @@ class Uniform(AbstractDensity):
         return jnp.broadcast_to(self.value, x.shape[:-1]).astype(x.dtype)
 
 
-def _bump_arrays(centers, widths, weights):
-    """`(centers (k, 2), widths (k,), weights (k,))`, widths and weights broadcast."""
-    centers = jnp.asarray(centers, dtype=float).reshape(-1, 2)
-    k = centers.shape[0]
-    widths = jnp.broadcast_to(jnp.asarray(widths, dtype=float), (k,))
-    return centers, widths, jnp.broadcast_to(jnp.asarray(weights, dtype=float), (k,))
-
-
-def _gaussian_sum(x, centers, widths, weights):
-    """$\\sum_k w_k \\exp(-\\|x - m_k\\|^2 / (2 s_k^2))$ at every point of `x` `(..., 2)`."""
-    x = jnp.asarray(x)
-    lead = (1,) * (x.ndim - 1)
-    d2 = jnp.sum((x[..., None, :] - centers.reshape(lead + centers.shape)) ** 2, axis=-1)
-    w = weights.reshape(lead + weights.shape)
-    s = widths.reshape(lead + widths.shape)
-    return jnp.sum(w * jnp.exp(-d2 / (2 * s**2)), axis=-1)
-
-
 class GaussianBumps(AbstractDensity):
     """$\\rho(x) = b + \\sum_k a_k \\exp(-\\|x - m_k\\|^2 / (2 s_k^2))$."""
 
@@ -68,11 +50,20 @@ class GaussianBumps(AbstractDensity):
     base: Float[Array, ""]
 
     def __init__(self, centers, widths, amplitudes, base=1.0):
-        self.centers, self.widths, self.amplitudes = _bump_arrays(centers, widths, amplitudes)
+        self.centers = jnp.asarray(centers, dtype=float).reshape(-1, 2)
+        k = self.centers.shape[0]
+        self.widths = jnp.broadcast_to(jnp.asarray(widths, dtype=float), (k,))
+        self.amplitudes = jnp.broadcast_to(jnp.asarray(amplitudes, dtype=float), (k,))
         self.base = jnp.asarray(base, dtype=float)
 
     def __call__(self, x):
-        return self.base + _gaussian_sum(x, self.centers, self.widths, self.amplitudes)
+        x = jnp.asarray(x)
+        lead = (1,) * (x.ndim - 1)
+        c = self.centers.reshape(lead + self.centers.shape)
+        d2 = jnp.sum((x[..., None, :] - c) ** 2, axis=-1)
+        a = self.amplitudes.reshape(lead + self.amplitudes.shape)
+        s = self.widths.reshape(lead + self.widths.shape)
+        return self.base + jnp.sum(a * jnp.exp(-d2 / (2 * s**2)), axis=-1)
 
 
 class LogGaussianBumps(AbstractDensity):
@@ -86,17 +77,14 @@ class LogGaussianBumps(AbstractDensity):
     c\\rho$, which is $b \\to b + \\log c$.
     """
 
-    centers: Float[Array, "k 2"]
-    widths: Float[Array, " k"]
-    coefficients: Float[Array, " k"]
-    base: Float[Array, ""]
+    log_rho: GaussianBumps
+    """$\\log\\rho$ (its amplitudes are the coefficients $a_k$)."""
 
     def __init__(self, centers, widths, coefficients, base=0.0):
-        self.centers, self.widths, self.coefficients = _bump_arrays(centers, widths, coefficients)
-        self.base = jnp.asarray(base, dtype=float)
+        self.log_rho = GaussianBumps(centers, widths, coefficients, base)
 
     def __call__(self, x):
-        return jnp.exp(self.base + _gaussian_sum(x, self.centers, self.widths, self.coefficients))
+        return jnp.exp(self.log_rho(x))
 
 
 class TanhFront(AbstractDensity):

@@ -24,13 +24,13 @@ gradient). Either way one preconditioner, `preconditioner`, is rebuilt at each
 linearisation:
 
 - `block_jacobi`: the exact $2\\times 2$ diagonal blocks $\\nabla^2_{p_i p_i} E$ (summed
-  from the element blocks when assembled), otherwise read from $2C$ products with the probes $\\sum_{c(i) = c} e_{i,k}$ of a colouring $c$ of the
-  vertices in which no two neighbours share a colour (`vertex_colouring`; the ODT and
-  fan-CVT energies are sums over triangles, so $\\nabla^2_{p_i p_j} E = 0$ unless $p_i,
-  p_j$ share one, and a probe's product holds each of its vertices' block column
-  untouched; for an energy with wider coupling the blocks are approximate, which only
-  slows CG). About 7 colours: 14 products. The blocks vary with the local mesh size and
-  density by orders of magnitude.
+  from the element blocks when assembled), otherwise read from $2C$ products with the
+  probes $\\sum_{c(i) = c} e_{i,k}$ of a colouring $c$ of the vertices in which no two
+  neighbours share a colour (`vertex_colouring`; the ODT and fan-CVT energies are sums
+  over triangles, so $\\nabla^2_{p_i p_j} E = 0$ unless $p_i, p_j$ share one, and a
+  probe's product holds each of its vertices' block column untouched; for an energy with
+  wider coupling the blocks are approximate, which only slows CG). About 7 colours: 14
+  products. The blocks vary with the local mesh size and density by orders of magnitude.
 - a coarse level (`coarse_matrix`, when there are at least 4 aggregates of
   `AGGREGATE_SIZE` vertices): $R A R^T$ for $R$ the sums over the cells of a uniform
   grid (aggregation), read from $2C'$ more products with the probes of a distance-2
@@ -276,10 +276,11 @@ class Preconditioner(eqx.Module):
         return z + jnp.where(ok, xc, 0.0)[self.aggregate]
 
 
-def preconditioner(mv: Callable, pr: Probes, like) -> Preconditioner:
+def preconditioner(mv: Callable, pr: Probes, like, inv_blocks=None) -> Preconditioner:
     """The `Preconditioner` of the symmetric operator `mv` (2C products, and 2C' more
-    for the coarse level)."""
-    inv = block_jacobi(mv, pr.colour, pr.n_colours, like)
+    for the coarse level); `inv_blocks`, when given, are its inverse diagonal blocks and
+    take the 2C products' place."""
+    inv = block_jacobi(mv, pr.colour, pr.n_colours, like) if inv_blocks is None else inv_blocks
     if pr.aggregate is None:
         return Preconditioner(inv, None, None)
     chol = jnp.linalg.cholesky(coarse_matrix(mv, pr, like))
@@ -329,14 +330,12 @@ def _invert_blocks(blocks):
     return jnp.einsum("nik,nk,njk->nij", vec, inv, vec)
 
 
-def element_preconditioner(op: ElementHessian, pr: Probes, like) -> Preconditioner:
-    """`preconditioner` with the diagonal blocks read from the assembled Hessian (no
-    probes); the coarse level from $2C'$ of its (cheap) products."""
-    inv = _invert_blocks(op.diagonal_blocks())
-    if pr.aggregate is None:
-        return Preconditioner(inv, None, None)
-    chol = jnp.linalg.cholesky(coarse_matrix(op.mv, pr, like))
-    return Preconditioner(inv, pr.aggregate, chol)
+def assembled(energy: AbstractEnergy, mesh: Mesh, free, y, pr: Probes):
+    """`(ElementHessian, Preconditioner)` at the free coordinates `y`: the diagonal blocks
+    summed from the element blocks (no probes), the coarse level from $2C'$ of its
+    (cheap) products."""
+    op = element_hessian(energy, mesh.points.at[free].set(y), mesh, free)
+    return op, preconditioner(op.mv, pr, y, _invert_blocks(op.diagonal_blocks()))
 
 
 def _n_probes(pr: Probes):
@@ -412,9 +411,7 @@ class BlockJacobiCG(lx.AbstractLinearSolver):
         if self.element is not None:
             # the operator is the Hessian at its linearisation point: assemble it there
             energy, mesh, free = self.element
-            points = mesh.points.at[free].set(operator.x)
-            op = element_hessian(energy, points, mesh, free)
-            return op, element_preconditioner(op, self.probes, like)
+            return assembled(energy, mesh, free, operator.x, self.probes)
         operator = lx.linearise(operator)
         return operator, preconditioner(operator.mv, self.probes, like)
 
@@ -480,9 +477,8 @@ class NewtonCG(optx.AbstractMinimiser):
         energy, mesh, free = args
         if energy.sum_of_triangles:
             f, g = jax.value_and_grad(value)(y)
-            op = element_hessian(energy, mesh.points.at[free].set(y), mesh, free)
+            op, precond = assembled(energy, mesh, free, y, self.probes)
             hvp = op.mv
-            precond = element_preconditioner(op, self.probes, y)
             probe_products = _n_coarse_probes(self.probes)
         else:
             g, hvp, f = jax.linearize(grad_value, y, has_aux=True)
