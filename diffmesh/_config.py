@@ -35,6 +35,7 @@ class ConfigError(ValueError):
 
 DOMAINS = ("unit_square", "rectangle", "disk", "l_shape", "square_with_hole")
 MESH_KINDS = ("random", "jittered", "triangle", "multilevel")
+COARSE_SOLVERS = ("auto", "host", "loop")
 DENSITIES = ("uniform", "gaussian_bumps", "tanh_front")
 CONVEX = ("squared_norm", "quadratic_form", "exp_squared_norm")
 ENERGIES = ("odt", "cvt")
@@ -60,14 +61,16 @@ class MeshConfig:
     of about `n / 4^S` vertices (at least `coarse`) optimised for `solver.max_steps`
     iterations, then S 1:4 splits in all, with `level_steps` iterations after every
     `max_splits` of them at most and at the end (`solver.method` and the solver options
-    on every level)."""
+    on every compiled level). `coarse_solver`: `generate_mesh`'s (`auto`: its default,
+    the host Lloyd for a uniform density with the boundary held)."""
 
     n: int = 2000
     kind: str = "random"
     seed: int = 0
     coarse: int = 1500
-    level_steps: int = 60
+    level_steps: int = 50
     max_splits: int = 3
+    coarse_solver: str = "auto"
 
 
 @dataclass
@@ -165,6 +168,7 @@ class RunConfig:
 _CHOICES = {
     "domain.name": DOMAINS,
     "mesh.kind": MESH_KINDS,
+    "mesh.coarse_solver": COARSE_SOLVERS,
     "rho.kind": DENSITIES,
     "u.kind": CONVEX,
     "solver.energy": ENERGIES,

@@ -17,15 +17,41 @@ import numpy as np
 
 from ._density import Uniform, as_density, check_density
 from ._domain import Polygon
-from ._flip import flip_to_delaunay
+from ._geometry import is_padding
+from ._host_lloyd import host_delaunay, host_lloyd
 from ._initial import initial_mesh
 from ._mesh import Mesh, VertexKind
-from ._metrics import mesh_quality
-from ._solution import Solution
+from ._solution import Result, Solution
 from ._solve import default_method, optimize
 
 
 __all__ = ["coarse_start", "generate_mesh", "split_uniform"]
+
+
+def _split_arrays(points: np.ndarray, tri: np.ndarray, boundary: np.ndarray):
+    """`split_uniform` on host arrays: `(points, triangles, boundary edges)` after one
+    1:4 split, the boundary edges (directed, interior on the left) halved in place."""
+    n = points.shape[0]
+    # edge opposite corner k: (k+1, k+2), as one int64 key
+    e = np.stack([tri[:, [1, 2]], tri[:, [2, 0]], tri[:, [0, 1]]], axis=1).reshape(-1, 2)
+    key = np.minimum(e[:, 0], e[:, 1]) * n + np.maximum(e[:, 0], e[:, 1])
+    uniq, inv = np.unique(key, return_inverse=True)
+    mid = n + inv.reshape(-1, 3)
+    new = np.concatenate([points, 0.5 * (points[uniq // n] + points[uniq % n])])
+    a, b, c = tri.T
+    ma, mb, mc = mid.T  # midpoints of bc, ca, ab
+    children = np.concatenate(
+        [
+            np.stack([a, mc, mb], axis=1),
+            np.stack([b, ma, mc], axis=1),
+            np.stack([c, mb, ma], axis=1),
+            np.stack([ma, mb, mc], axis=1),
+        ]
+    )
+    bk = np.minimum(boundary[:, 0], boundary[:, 1]) * n + np.maximum(boundary[:, 0], boundary[:, 1])
+    bm = n + np.searchsorted(uniq, bk)
+    halves = np.stack([np.stack([boundary[:, 0], bm], 1), np.stack([bm, boundary[:, 1]], 1)], 1)
+    return new, children, halves.reshape(-1, 2)
 
 
 def split_uniform(mesh: Mesh, domain: Polygon | None = None) -> Mesh:
@@ -42,22 +68,7 @@ def split_uniform(mesh: Mesh, domain: Polygon | None = None) -> Mesh:
     """
     p = np.asarray(mesh.points, dtype=np.float64)
     tri = np.asarray(mesh.triangles, dtype=np.int64)
-    # edge opposite corner k: (k+1, k+2)
-    edges = np.stack([tri[:, [1, 2]], tri[:, [2, 0]], tri[:, [0, 1]]], axis=1)
-    key = np.sort(edges, axis=-1).reshape(-1, 2)
-    uniq, inv = np.unique(key, axis=0, return_inverse=True)
-    mid = p.shape[0] + inv.reshape(-1, 3)
-    points = np.concatenate([p, 0.5 * (p[uniq[:, 0]] + p[uniq[:, 1]])])
-    a, b, c = tri.T
-    ma, mb, mc = mid.T  # midpoints of bc, ca, ab
-    children = np.concatenate(
-        [
-            np.stack([a, mc, mb], axis=1),
-            np.stack([b, ma, mc], axis=1),
-            np.stack([c, mb, ma], axis=1),
-            np.stack([ma, mb, mc], axis=1),
-        ]
-    )
+    points, children, _ = _split_arrays(p, tri, mesh.boundary_edges())
     fixed = None
     if domain is None:
         fixed = np.flatnonzero(np.asarray(mesh.vertex_kind) == VertexKind.FIXED)
@@ -66,8 +77,18 @@ def split_uniform(mesh: Mesh, domain: Polygon | None = None) -> Mesh:
     )
 
 
-_SPLIT_FLIP_CAPACITY = 1024
-"""Flip buffer after a split (`flip_to_delaunay(capacity=...)`)."""
+def refine(mesh: Mesh, domain: Polygon, splits: int) -> Mesh:
+    """`splits` 1:4 splits of `mesh`, then its constrained Delaunay triangulation
+    (`host_delaunay`), all on the host: after a split only the children of obtuse
+    triangles can be illegal, and Triangle fixes them in about 0.1 s at 1e5 vertices
+    where `flip_to_delaunay` compiled for about 2 s. Tagged once, at the end."""
+    p = np.asarray(mesh.points, dtype=np.float64)
+    tri = np.asarray(mesh.triangles, dtype=np.int64)
+    bnd = mesh.boundary_edges()
+    for _ in range(splits):
+        p, tri, bnd = _split_arrays(p, tri, bnd)
+    tri, _ = host_delaunay(domain, p, bnd)
+    return Mesh.from_arrays(p.astype(np.asarray(mesh.points).dtype), tri, domain=domain)
 
 
 def _counts_after(n: int, t: int, b: int, levels: int) -> int:
@@ -152,8 +173,10 @@ def generate_mesh(
     coarse: int = 1500,
     method: str | None = None,
     coarse_steps: int = 300,
-    level_steps: int = 60,
+    level_steps: int = 50,
     max_splits: int = 3,
+    coarse_solver: str | None = None,
+    polish_steps: int | None = None,
     stop=None,
     **options,
 ) -> Solution:
@@ -161,9 +184,10 @@ def generate_mesh(
 
     Optimise a random start of about $n / 4^S$ vertices (at least `coarse`), then split
     every triangle into four (`split_uniform`) $S$ times in all, optimising after every
-    `max_splits` splits at most (each optimised level is one more compilation: at
-    n = 1e5 the compile time, about 9 s per level, was most of the run) and at the end,
-    each time after flipping to Delaunay. The final count is within 1% of `n` (exactly
+    `max_splits` splits at most (each compiled level costs about 9 s of XLA compilation
+    on the 2-core machine, most of the run at n = 1e5; hence the host coarse level,
+    `coarse_solver`) and at the end, each time after re-triangulating to Delaunay on
+    the host (`refine`). The final count is within 1% of `n` (exactly
     predictable from the start, whose size is chosen for it). ``000_6d9cd82716772d5f.txt`` "Centroidal Voronoi
     tessellation" (Lloyd) and "Optimal Delaunay triangulation" for the energies.
 
@@ -185,12 +209,34 @@ def generate_mesh(
       one after the other: 46.6 s cold and 9.8 s warm (0.16223 / 37.8 degrees) against
       Lloyd's 38.9 and 6.7 s (0.16290 / 36.1 degrees).
     - `coarse_steps`, `level_steps`: most iterations on the coarse level and on each
-      finer level.
+      finer level. `level_steps` was 60 before the host coarse level; with it and the
+      polish, 50 measured at n = 1e5, seeds 0-3: N E 0.16241-0.16264, min angle
+      35.8-37.5 degrees (60: 0.16237-0.16260, 36.1-38.5), 0.6 s less; on seeds 4-7, 60
+      steps and 3 polish steps ended seed 5 at 34.1 degrees (the L-BFGS's min angle went
+      36.0 at step 50 to 33.8 at 60), 50 and 4 at 35.8-36.9.
     - `max_splits`: most 1:4 splits between two optimised levels (1 optimises after
       every split). Measured at n = 1e5 (seed 0, 60 steps per level): 3 splits from
       1,631 vertices give N E 0.16290 / 36.1 degrees in 28.5 s, 2 from 6,364 give
       0.16280 / 36.9 degrees in 31.8 s, against 0.16284 / 38.4 degrees in 58 s with a
       level after every split (30 steps each).
+    - `coarse_solver`: how the coarse level is optimised. `"host"`: Lloyd's iteration in
+      NumPy with Triangle's re-triangulation (`host_lloyd`, boundary held), which
+      compiles nothing, so only the finest level is compiled (measured at n = 1e5 on
+      the 2-core machine: the compiled coarse level took 11.8 s cold, 9 s of it XLA
+      compilation, where 300 host iterations take about 1.2 s). `"loop"`: `optimize`
+      with `method`, as the finer levels (a density's sliding boundary, `SolverOptions`
+      on the coarse level). Default: `"host"` for a uniform density with the boundary
+      held (`fix_boundary` not given or true) when finer levels follow (`n` at least
+      4 `coarse`), else `"loop"` (a single level is the result, and gets `method`).
+    - `polish_steps`: host Lloyd iterations (`host_lloyd`) after the finest level, for
+      CVT with the host coarse level (default 3; 0 for ODT, where a Lloyd step is not a
+      descent step). The L-BFGS's min angle wanders from step to step (at n = 1e5,
+      seed 0: 36.5, 34.7, 29.8, 37.0, 37.5, 37.3, 34.8 degrees every 10 steps) while its
+      N E settles; a Lloyd step is a smoothing descent step of the same energy. Measured
+      at 1e5 after 60 L-BFGS steps, seed 0: min angle 34.8 -> 35.7 (2 steps), 36.5
+      (5); seed 2: 36.0 -> 36.3, 36.6; N E unchanged to 1e-5; about 0.4 s a step. It is
+      slow where one defect holds the minimum (seed 5: 33.8 -> 34.1 in 3 steps, 35.0 in
+      10), so it does not guarantee an angle.
     - `stop`: optional callable asked before each level after the first; when it returns
       true the run ends with the last optimised level (fewer vertices than `n`; its
       `levels` records say how many levels ran).
@@ -206,7 +252,9 @@ def generate_mesh(
 
     **Returns:** the finest level's `Solution` (its `history` is that level's; its
     `wall_time_s` and `compile_time_s` cover all levels; `levels` lists each level's
-    `n_points`, `n_steps`, `result` and `wall_time_s`; `quality` says whether every
+    `n_points`, `n_steps`, `result` and `wall_time_s` (`solver` "host-lloyd" for a host
+    coarse level; the finest level's `polish`: its host Lloyd `n_steps` and
+    `wall_time_s`); `quality` says whether every
     angle is within [`MIN_ANGLE`, `MAX_ANGLE`] degrees: `min_angle_deg`,
     `max_angle_deg`, `met`, and `reason` when not met: a domain corner sharper than
     `MIN_ANGLE` (no mesh can meet it), or the iterations given did not reach it).
@@ -224,13 +272,30 @@ def generate_mesh(
     ):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"`{name}` must be a positive integer, got {value!r}.")
+    uniform = rho is None or isinstance(as_density(rho), Uniform)
+    held = options.get("fix_boundary", True) is not False
+    splits = _levels(int(n), coarse)
+    if coarse_solver is None:
+        coarse_solver = "host" if uniform and held and splits > 0 else "loop"
+    if coarse_solver not in ("host", "loop"):
+        raise ValueError(f"`coarse_solver` must be 'host' or 'loop', got {coarse_solver!r}.")
+    if coarse_solver == "host" and not (uniform and held):
+        raise ValueError(
+            "`coarse_solver`='host' holds the boundary and has no density: it needs a "
+            "uniform `rho` and `fix_boundary` not false; use 'loop'."
+        )
+    if polish_steps is not None and (
+        isinstance(polish_steps, bool) or not isinstance(polish_steps, int) or polish_steps < 0
+    ):
+        raise ValueError(f"`polish_steps` must be a non-negative integer, got {polish_steps!r}.")
+    if polish_steps and coarse_solver != "host":
+        raise ValueError("`polish_steps` needs the host solver's case (`coarse_solver`='host').")
     if isinstance(level_steps, bool) or not isinstance(level_steps, int) or level_steps < 0:
         raise ValueError(f"`level_steps` must be a non-negative integer, got {level_steps!r}.")
     if rho is not None:
         # on the domain itself, before any work (the energies check it again per mesh)
         probe = initial_mesh(domain, min(int(n), 2000), seed=seed)
         check_density(as_density(rho), np.asarray(probe.points), "rho")
-    splits = _levels(int(n), coarse)
     groups = _split_groups(splits, max_splits)
     mesh, _ = _coarse_start(domain, int(n), splits, seed, rho)
     if method is None:
@@ -254,16 +319,15 @@ def generate_mesh(
             # steps (level_steps=0)
             if sol is not None and sol.mesh.n_points == mesh.n_points:
                 mesh = sol.mesh
-            for _ in range(groups[level - 1]):
-                mesh = split_uniform(mesh, domain)
-            # only the children of obtuse triangles can be illegal: the small buffer
-            # alone (one compiled pass, not two; measured at 1e5 on 60,253 illegal
-            # edges it also ran faster, 197 vs 262 ms)
-            mesh, _ = flip_to_delaunay(mesh, capacity=_SPLIT_FLIP_CAPACITY)
+            mesh = refine(mesh, domain, groups[level - 1])
         steps = coarse_steps if level == 0 else level_steps
         if steps == 0:
             continue
         t = time.perf_counter()
+        if level == 0 and coarse_solver == "host":
+            sol = _host_level(mesh, domain, steps)
+            records.append(dict(sol.levels[0], wall_time_s=time.perf_counter() - t))
+            continue
         fix = options.get("fix_boundary", None if (level == 0 and rho is not None) else True)
         extra = {"fix_boundary": fix}
         if energy == "odt" and level == 0 and "warm_start" not in options:
@@ -283,6 +347,21 @@ def generate_mesh(
                 wall_time_s=time.perf_counter() - t,
             )
         )
+    if polish_steps is None:
+        polish_steps = 3 if energy == "cvt" and coarse_solver == "host" else 0
+    if polish_steps and sol is not None and sol.mesh.n_points == mesh.n_points:
+        t = time.perf_counter()
+        polished = _host_level(sol.mesh, domain, polish_steps, delaunay=True)
+        sol = Solution(
+            mesh=polished.mesh,
+            result=sol.result,
+            n_steps=sol.n_steps,
+            history=sol.history,
+            levels=sol.levels,
+        )
+        # a stage of the finest level, not a level of its own
+        polish = dict(n_steps=polished.n_steps, wall_time_s=time.perf_counter() - t)
+        records[-1] = dict(records[-1], polish=polish)
     if sol is None or sol.mesh.n_points != mesh.n_points:
         # level_steps=0: return the refined, unoptimised mesh
         sol = Solution(mesh=mesh, result=0, n_steps=0, history={})
@@ -298,16 +377,53 @@ def generate_mesh(
     )
 
 
+def _host_level(mesh: Mesh, domain: Polygon, steps: int, delaunay: bool = False) -> Solution:
+    """`host_lloyd` on `mesh` (boundary held; `delaunay`: `mesh` is Delaunay already), as
+    a `Solution` whose `levels` holds its record."""
+    held = np.asarray(mesh.vertex_kind) != VertexKind.INTERIOR
+    given = (np.asarray(mesh.triangles), np.asarray(mesh.neighbors)) if delaunay else None
+    p, tri, k, history = host_lloyd(
+        domain,
+        np.asarray(mesh.points),
+        held,
+        mesh.boundary_edges(),
+        steps=steps,
+        triangulation=given,
+    )
+    out = Mesh.from_arrays(p.astype(np.asarray(mesh.points).dtype), tri, domain=domain)
+    converged = k < steps or history["max_displacement"][-1] <= 1e-4 * np.sqrt(
+        domain.area / p.shape[0]
+    )
+    result = Result.SUCCESSFUL if converged else Result.MAX_STEPS_REACHED
+    record = dict(n_points=out.n_points, n_steps=k, result=result.name.lower(), solver="host-lloyd")
+    return Solution(mesh=out, result=int(result), n_steps=k, history=history, levels=(record,))
+
+
 MIN_ANGLE, MAX_ANGLE = 30.0, 120.0
 """The angle target `generate_mesh` reports on (degrees; issue 12's)."""
+
+
+def _angle_extremes(mesh: Mesh) -> tuple[float, float]:
+    """Smallest and largest angle in degrees, on the host (no compilation), padding left
+    out."""
+    tri = np.asarray(mesh.triangles)
+    tri = tri[~is_padding(tri)]
+    p = np.asarray(mesh.points, dtype=np.float64)[tri]
+    ang = []
+    for k in range(3):
+        u = p[:, (k + 1) % 3] - p[:, k]
+        v = p[:, (k + 2) % 3] - p[:, k]
+        cross = np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0])
+        ang.append(np.degrees(np.arctan2(cross, (u * v).sum(1))))
+    ang = np.stack(ang, 1)
+    return float(ang.min()), float(ang.max())
 
 
 def angle_report(mesh: Mesh, domain: Polygon) -> dict:
     """`{min_angle_deg, max_angle_deg, met, reason}` of `mesh` against the target
     [`MIN_ANGLE`, `MAX_ANGLE`]; `reason` (None when met) names a domain corner sharper
     than `MIN_ANGLE`, which no mesh can meet, before anything else."""
-    quality = mesh_quality(mesh)
-    lo, hi = quality["min_angle_deg"], quality["max_angle_deg"]
+    lo, hi = _angle_extremes(mesh)
     met = lo >= MIN_ANGLE and hi <= MAX_ANGLE
     reason = None
     corners = domain.corner_angles()

@@ -324,6 +324,7 @@ def _generate(cfg, kwargs, stop):
         coarse_steps=int(s.max_steps),
         level_steps=int(cfg.mesh.level_steps),
         max_splits=int(cfg.mesh.max_splits),
+        coarse_solver=None if cfg.mesh.coarse_solver == "auto" else str(cfg.mesh.coarse_solver),
         stop=asked,
         **extra,
         **given,

@@ -1,0 +1,237 @@
+"""Lloyd's iteration on the host (NumPy, SciPy's Qhull or Triangle): the coarse level of
+`generate_mesh`, which then compiles nothing.
+
+Why on the host: at the coarse level (about 1,500 vertices) one jit-compiled loop costs
+about 10 s of XLA compilation on the 2-core machine and well under a second to run, while
+a NumPy iteration there costs a few milliseconds. Only the finest level, where the work
+is, is compiled.
+
+The cell of an interior vertex $p_i$ of a Delaunay triangulation is the polygon of the
+circumcentres $c_t$ of its triangles (``000_6d9cd82716772d5f.txt`` "Voronoi diagram",
+duality with the Delaunay triangulation). It is the union, with signs, of the pieces
+$(p_i, m_{ij}, c_t, m_{ik})$ of its triangles $t = (i, j, k)$ ($m$ the edge midpoints):
+the segments $p_i m_{ij}$ cancel between the two triangles of an edge, and $m_{ij}$ lies
+on the Voronoi edge $c_t c_{t'}$ (the bisector of $p_i p_j$), so it adds no area. A
+negative piece (an obtuse angle) is what makes the sum exact. Lloyd moves each interior
+vertex to its cell's centroid (``000_6d9cd82716772d5f.txt`` "Centroidal Voronoi
+tessellation"), boundary vertices held.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import triangle as triangle_lib
+
+from ._domain import Polygon
+from ._initial import _hole_markers
+
+
+__all__ = ["host_delaunay", "host_lloyd"]
+
+
+def host_delaunay(
+    domain: Polygon, points: np.ndarray, segments: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The constrained Delaunay triangulation of `points` in `domain` with the boundary
+    `segments` (vertex pairs), by Triangle on the host (five times faster than Qhull at
+    1,600 points: 1.2 against 6.2 ms). **Returns:** `(triangles, neighbours)`, both
+    `(n_triangles, 3)`: counter-clockwise triangles, and the triangle across the edge
+    opposite each corner (-1 on the boundary)."""
+    data = {"vertices": np.array(points, np.float64), "segments": np.array(segments)}
+    if domain.holes:
+        data["holes"] = _hole_markers(domain)
+    out = triangle_lib.triangulate(data, "pQn")
+    if out["vertices"].shape[0] != points.shape[0]:
+        raise ValueError("Triangle inserted points into the constrained triangulation.")
+    return np.asarray(out["triangles"], np.int64), np.asarray(out["neighbors"], np.int64)
+
+
+def _cross(u, v):
+    return u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+
+
+def cell_moments(
+    points: np.ndarray, tri: np.ndarray, nbr: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Area, first moment and second moment about the site of each vertex's fan cell
+    (module docstring), cut at the mesh boundary: `(area (n,), moment (n, 2),
+    second (n,))`, $\\int_{V_i} 1$, $\\int_{V_i} x$, $\\int_{V_i} |x - p_i|^2$.
+
+    The cut: where a triangle $(i, j, k)$'s circumcentre lies beyond its own boundary
+    edge $jk$ (the angle at $i$ obtuse), the triangle's part of each cell ends at that
+    edge: $i$'s piece is $(p_i, m_{ij}, x_1, x_2, m_{ik})$, $j$'s $(p_j, x_1, m_{ji})$
+    and $k$'s $(p_k, m_{ki}, x_2)$, with $x_1, x_2$ where the bisectors of $ij$ and
+    $ik$ meet $jk$. Uncut, the fans of the vertices next to the boundary reach outside
+    the domain and Lloyd pulls them onto it (measured: min angle 1.3 degrees after 300
+    iterations from a random start of 1,631 vertices). Exact clipped Voronoi cells at
+    every vertex of a Delaunay mesh whose circumcentres leave the domain only through
+    their own boundary edges."""
+    n = points.shape[0]
+    # one contiguous (T,) array per corner and coordinate: NumPy's per-call cost, not
+    # its arithmetic, is the price at the coarse level's 3,000 triangles
+    x = [np.ascontiguousarray(points[tri[:, k], 0]) for k in range(3)]
+    y = [np.ascontiguousarray(points[tri[:, k], 1]) for k in range(3)]
+    abx, aby, acx, acy = x[1] - x[0], y[1] - y[0], x[2] - x[0], y[2] - y[0]
+    ab2, ac2 = abx * abx + aby * aby, acx * acx + acy * acy
+    d = 2.0 * (abx * acy - aby * acx)
+    ccx = x[0] + (acy * ab2 - aby * ac2) / d
+    ccy = y[0] + (abx * ac2 - acx * ab2) / d
+    mx = [0.5 * (x[k] + x[(k + 1) % 3]) for k in range(3)]  # edge (k, k+1)
+    my = [0.5 * (y[k] + y[(k + 1) % 3]) for k in range(3)]
+    # each corner's piece as the fan (v, A, B, C, D), its own arrays: uncut
+    # (v, m1, cc, cc, m2)
+    fan = [
+        [
+            [a.copy(), b.copy()]
+            for a, b in ((mx[k], my[k]), (ccx, ccy), (ccx, ccy), (mx[k - 1], my[k - 1]))
+        ]
+        for k in range(3)
+    ]
+    for k in range(3):
+        i, j, h = k, (k + 1) % 3, (k + 2) % 3
+        # the edge j -> h opposite i has the triangle on its left: depth < 0 is beyond
+        ex, ey = x[h] - x[j], y[h] - y[j]
+        depth = ex * (ccy - y[j]) - ey * (ccx - x[j])
+        cut = np.flatnonzero((nbr[:, k] < 0) & (depth < 0))
+        if not cut.size:
+            continue
+        cx, cy, dc = ccx[cut], ccy[cut], depth[cut]
+        ox, oy, ecx, ecy = x[j][cut], y[j][cut], ex[cut], ey[cut]
+        xs = []
+        for m in (i, h):  # the midpoints of ij and ki, on the bisectors through cc
+            qx, qy = mx[m][cut], my[m][cut]
+            dq = ecx * (qy - oy) - ecy * (qx - ox)  # > 0: an edge at an inner vertex
+            t = dq / (dq - dc)
+            xs.append((qx + t * (cx - qx), qy + t * (cy - qy)))
+        x1, x2 = xs
+        # i: (p_i, m_ij, x1, x2, m_ik); j: (p_j, x1, m_ji); k: (p_k, m_ki, x2)
+        for (c, q), pt in (
+            [((i, 1), x1), ((i, 2), x2)]
+            + [((j, q), x1) for q in range(3)]
+            + [((h, q), x2) for q in (1, 2, 3)]
+        ):
+            fan[c][q][0][cut], fan[c][q][1][cut] = pt
+    area = np.zeros(n)
+    moment = np.zeros((n, 2))
+    second = np.zeros(n)
+    for k in range(3):
+        vx, vy = x[k], y[k]
+        a_k = m_x = m_y = s_k = 0.0
+        for q in range(3):
+            ux, uy = fan[k][q][0] - vx, fan[k][q][1] - vy
+            wx, wy = fan[k][q + 1][0] - vx, fan[k][q + 1][1] - vy
+            s = 0.5 * (ux * wy - uy * wx)
+            a_k = a_k + s
+            m_x = m_x + s * (vx + (ux + wx) / 3.0)
+            m_y = m_y + s * (vy + (uy + wy) / 3.0)
+            # the triangle (0, u, w): A / 6 (|u|^2 + |w|^2 + u . w)
+            s_k = s_k + s / 6.0 * (ux * ux + uy * uy + wx * wx + wy * wy + ux * wx + uy * wy)
+        at = tri[:, k]
+        area += np.bincount(at, a_k, n)
+        moment[:, 0] += np.bincount(at, m_x, n)
+        moment[:, 1] += np.bincount(at, m_y, n)
+        second += np.bincount(at, s_k, n)
+    return area, moment, second
+
+
+def _min_angle(points: np.ndarray, tri: np.ndarray) -> float:
+    p = points[tri]
+    lo = np.inf
+    for k in range(3):
+        u, w = p[:, (k + 1) % 3] - p[:, k], p[:, (k + 2) % 3] - p[:, k]
+        lo = min(lo, float(np.arctan2(np.abs(_cross(u, w)), (u * w).sum(1)).min()))
+    return float(np.degrees(lo))
+
+
+def _edge_keys(tri: np.ndarray, n: int) -> np.ndarray:
+    """Sorted keys of the edges, each once: of a consistently oriented mesh's half-edges
+    $a \\to b$ those with $a < b$ hold every interior edge once (its twin runs the other
+    way) and half the boundary ones, which never change here. A sort, not `np.unique`:
+    at 1e5 vertices the unique was 0.8 s of 1.9 s for three polish steps."""
+    a = tri.ravel()
+    b = tri[:, [1, 2, 0]].ravel()
+    up = a < b
+    return np.sort(a[up] * n + b[up])
+
+
+def _n_new(keys: np.ndarray, old: np.ndarray) -> int:
+    """How many of the sorted `keys` are not in the sorted `old`."""
+    at = np.minimum(np.searchsorted(old, keys), old.size - 1)
+    return int((old[at] != keys).sum())
+
+
+def host_lloyd(
+    domain: Polygon,
+    points: np.ndarray,
+    held: np.ndarray,
+    segments: np.ndarray,
+    *,
+    steps: int,
+    tol: float = 1e-4,
+    triangulation: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray, int, dict]:
+    """Lloyd's iteration with re-triangulation, the vertices `held` held.
+
+    $p_i \\leftarrow \\int_{V_i} x\\,dx / |V_i|$ for the interior vertices, the cells
+    those of the Delaunay triangulation of the current points (module docstring). A
+    vertex whose centroid falls outside `domain` (a cell cut by the boundary, where the
+    fan is not the clipped cell) stays put that iteration.
+
+    **Arguments:** `domain`; `points` `(n, 2)`; `held`: `(n,)` bool, the boundary;
+    `segments`: the boundary segments (vertex pairs); `steps`: most iterations; `tol`:
+    stop when no vertex moves more than `tol` times the mean spacing; `triangulation`:
+    `(triangles, neighbours)` of `points` when they are already Delaunay (as
+    `host_delaunay` returns them), to skip the first triangulation.
+
+    **Returns:** `(points, triangles, iterations run, history)`, the triangles Delaunay
+    for the returned points; `history` holds the `Solution.history` keys, entry `k`
+    after iteration `k`: `energy` $\\sum_i \\int_{V_i} |x - p_i|^2$ (the CVT energy
+    for $\\rho = 1$), `grad_norm` $\\max |2 |V_i| (p_i - c_i)|$ over the interior
+    vertices, `max_displacement`, `flips` (edges of the new triangulation not in the
+    old), `min_angle_deg`, `n_inverted` (0: each triangulation is fresh), `step_size`
+    (1, Lloyd's full step) and `reset` (0).
+    """
+    p = np.array(points, dtype=np.float64)
+    n = p.shape[0]
+    h = np.sqrt(domain.area / n)
+    inner = np.flatnonzero(~np.asarray(held, bool))
+    if triangulation is None:
+        triangulation = host_delaunay(domain, p, segments)
+    tri, nbr = (np.asarray(a, np.int64) for a in triangulation)
+    rows = []
+
+    def record(area, moment, second, move, flips):
+        c = moment[inner] / area[inner, None]
+        g = 2.0 * area[inner, None] * (p[inner] - c)
+        rows.append((second.sum(), np.abs(g).max(initial=0.0), move, flips, _min_angle(p, tri)))
+        return c
+
+    area, moment, second = cell_moments(p, tri, nbr)
+    centroid = record(area, moment, second, 0.0, 0)
+    keys = _edge_keys(tri, n)
+    k = 0
+    while k < steps:
+        k += 1
+        ok = np.isfinite(centroid).all(1) & domain.contains(centroid)
+        new = np.where(ok[:, None], centroid, p[inner])
+        move = float(np.abs(new - p[inner]).max(initial=0.0))
+        p[inner] = new
+        tri, nbr = host_delaunay(domain, p, segments)
+        old, keys = keys, _edge_keys(tri, n)
+        flips = _n_new(keys, old)
+        area, moment, second = cell_moments(p, tri, nbr)
+        centroid = record(area, moment, second, move, flips)
+        if move <= tol * h:
+            break
+    cols = np.asarray(rows, dtype=np.float64).T
+    history = dict(
+        energy=cols[0],
+        grad_norm=cols[1],
+        max_displacement=cols[2],
+        flips=cols[3].astype(np.int64),
+        min_angle_deg=cols[4],
+        n_inverted=np.zeros(len(rows), np.int64),
+        step_size=np.where(np.arange(len(rows)) > 0, 1.0, 0.0),
+        reset=np.zeros(len(rows), bool),
+    )
+    return p, tri, k, history

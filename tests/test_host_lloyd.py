@@ -1,0 +1,145 @@
+"""The host Lloyd iteration of `generate_mesh`'s coarse level and polish
+(`diffmesh/_host_lloyd.py`) and the host refinement (`diffmesh._generate.refine`).
+
+Oracles: scipy's Voronoi diagram of the sites and their mirror images
+(`helpers.clipped_voronoi_moments`, exact clipped cells of a convex domain), the JAX
+`CVTEnergy` with cells clipped to the domain (a separate implementation) for Lloyd's
+descent, and Lawson flips (`flip_to_delaunay`) for the triangulation after a split.
+"""
+
+import numpy as np
+import pytest
+from helpers import clipped_voronoi_moments, exact_orientations, tri_set
+
+import diffmesh as dm
+from diffmesh import VertexKind as K
+from diffmesh._generate import refine
+from diffmesh._host_lloyd import cell_moments, host_delaunay, host_lloyd
+
+
+def _start(domain, n, seed):
+    m = dm.initial_mesh(domain, n, seed=seed)
+    held = np.asarray(m.vertex_kind) != K.INTERIOR
+    return m, np.asarray(m.points), held, m.boundary_edges()
+
+
+def _n_cut(points, tri, nbr):
+    """Triangles whose circumcentre lies beyond their own boundary edge (the cut)."""
+    p = points[tri]
+    n = 0
+    for k in range(3):
+        a, b, c = p[:, (k + 1) % 3], p[:, (k + 2) % 3], p[:, k]
+        # the circumcentre is beyond edge ab exactly when the angle at c is obtuse
+        obtuse = ((a - c) * (b - c)).sum(1) < 0
+        n += int((obtuse & (nbr[:, k] < 0)).sum())
+    return n
+
+
+@pytest.mark.parametrize("name,seed", [("unit_square", 3), ("unit_square", 8), ("disk", 21)])
+def test_cell_moments_are_the_clipped_voronoi_cells(name, seed):
+    """Area and centroid of every interior vertex's cell equal the Voronoi cell clipped
+    to the convex domain, on random starts (obtuse triangles, some cut at the boundary)
+    and after 20 Lloyd iterations."""
+    sq = getattr(dm, name)()
+    m, p, held, seg = _start(sq, 400, seed)
+    for q in (p, host_lloyd(sq, p, held, seg, steps=20)[0]):
+        tri, nbr = host_delaunay(sq, q, seg)
+        assert (exact_orientations(q, tri) > 0).all()
+        area, moment, second = cell_moments(q, tri, nbr)
+        mass, centroid, _ = clipped_voronoi_moments(q, sq.vertices)
+        inner = ~held
+        np.testing.assert_allclose(area[inner], mass[inner], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(moment[inner] / area[inner, None], centroid[inner], atol=1e-14)
+        # every cell, the boundary ones too (the mirror oracle cannot take a site on the
+        # boundary): they tile the domain, and their second moments sum to the clipped
+        # CVT energy as JAX's `CVTEnergy` computes it
+        assert area.sum() == pytest.approx(sq.area, rel=1e-13)
+        mesh = dm.Mesh.from_arrays(q, tri, domain=sq)
+        assert second.sum() == pytest.approx(
+            float(dm.CVTEnergy(domain=sq)(mesh.points, mesh)), rel=1e-12
+        )
+    assert _n_cut(p, *host_delaunay(sq, p, seg)) > 0  # the random start exercises the cut
+
+
+def test_the_cut_keeps_vertices_off_the_boundary():
+    """A triangle with an obtuse angle at an interior vertex next to a boundary edge: its
+    circumcentre is outside the square, and the vertex's cell ends at that edge, so its
+    centroid stays inside (uncut, the fan piece reaches outside and pulls it out)."""
+    sq = dm.unit_square()
+    pts = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0.5, 0.08], [0.3, 0.6], [0.7, 0.6]], float)
+    seg = np.array([[0, 1], [1, 2], [2, 3], [3, 0]])
+    tri, nbr = host_delaunay(sq, pts, seg)
+    assert _n_cut(pts, tri, nbr) > 0
+    area, moment, second = cell_moments(pts, tri, nbr)
+    mass, centroid, _ = clipped_voronoi_moments(pts, sq.vertices)
+    # (vertices 5 and 6 share a triangle whose circumcentre leaves through the top side,
+    # not its own edge: there the fan is not the clipped cell, as documented)
+    assert area[4] == pytest.approx(mass[4], abs=1e-15)
+    np.testing.assert_allclose(moment[4] / area[4], centroid[4], atol=1e-15)
+    assert 0 < (moment[4] / area[4])[1]
+
+
+@pytest.mark.parametrize("name", ["unit_square", "l_shape", "square_with_hole"])
+def test_host_lloyd_descends_and_holds_the_boundary(name):
+    """Each iteration lowers the clipped CVT energy (as JAX's `CVTEnergy` measures it),
+    keeps every triangle positive, and leaves the held vertices where they were; the
+    returned triangles are Delaunay (no illegal edge)."""
+    dom = getattr(dm, name)()
+    m, p, held, seg = _start(dom, 300, seed=5)
+    energy = dm.CVTEnergy(domain=dom)
+    values, q = [], p
+    for _ in range(8):
+        q, tri, k, history = host_lloyd(dom, q, held, seg, steps=1)
+        assert k == 1 and len(history["energy"]) == 2
+        mesh = dm.Mesh.from_arrays(q, tri, domain=dom)
+        assert (exact_orientations(q, tri) > 0).all()
+        assert int(dm.count_illegal(mesh)) == 0
+        values.append(float(energy(mesh.points, mesh)))
+        assert history["energy"][-1] == pytest.approx(values[-1], rel=1e-12)
+        assert history["n_inverted"][-1] == 0 and history["min_angle_deg"][-1] > 0
+    assert np.array_equal(q[held], p[held])
+    assert np.all(np.diff(values) < 0)
+
+
+def test_host_lloyd_stops_at_its_tolerance():
+    sq = dm.unit_square()
+    _, p, held, seg = _start(sq, 200, seed=2)
+    q, _, k, _ = host_lloyd(sq, p, held, seg, steps=10_000, tol=1e-3)
+    assert k < 10_000
+    _, _, again, _ = host_lloyd(sq, q, held, seg, steps=10, tol=1e-3)
+    assert again == 1  # already converged: one iteration to see it
+
+
+@pytest.mark.parametrize("name", ["unit_square", "l_shape", "square_with_hole"])
+def test_refine_is_the_split_flipped_to_delaunay(name):
+    dom = getattr(dm, name)()
+    m, p, held, seg = _start(dom, 300, seed=7)
+    q, tri, _, _ = host_lloyd(dom, p, held, seg, steps=30)
+    mesh = dm.Mesh.from_arrays(q, tri, domain=dom)
+    fine = refine(mesh, dom, 2)
+    flipped = mesh
+    for _ in range(2):
+        flipped, _ = dm.flip_to_delaunay(dm.split_uniform(flipped, dom))
+    # the same points, numbered alike (old ones first, then one per edge)
+    assert np.array_equal(np.asarray(fine.points), np.asarray(flipped.points)) or (
+        np.allclose(np.sort(np.asarray(fine.points), 0), np.sort(np.asarray(flipped.points), 0))
+    )
+    assert fine.n_triangles == flipped.n_triangles
+    assert dm.check_mesh(fine) == []
+    assert int(dm.count_illegal(fine)) == 0
+    kinds = np.asarray(fine.vertex_kind)
+    assert (kinds == K.FIXED).sum() == (np.asarray(mesh.vertex_kind) == K.FIXED).sum()
+    if np.array_equal(np.asarray(fine.points), np.asarray(flipped.points)):
+        assert tri_set(fine.triangles) == tri_set(flipped.triangles)
+
+
+def test_generate_mesh_solver_options_are_checked():
+    sq = dm.unit_square()
+    with pytest.raises(ValueError, match="`coarse_solver`"):
+        dm.generate_mesh(sq, 100, coarse_solver="gpu")
+    with pytest.raises(ValueError, match="`coarse_solver`"):
+        dm.generate_mesh(sq, 100, coarse_solver="host", rho=lambda x: 1.0 + x[0])
+    with pytest.raises(ValueError, match="`polish_steps`"):
+        dm.generate_mesh(sq, 100, polish_steps=-1)
+    with pytest.raises(ValueError, match="`polish_steps`"):
+        dm.generate_mesh(sq, 100, polish_steps=2, coarse_solver="loop")
