@@ -6,7 +6,7 @@ warm (the second of two runs with the same cache folder). Reports the vertex cou
 (cells clipped to the square), N_T Q_ODT, min and max angle, wall seconds in the process
 and the compile share, per level.
 
-Run:  python benchmarks/bench_generate.py --sizes 10000 100000 --seeds 0 1
+Run:  python benchmarks/bench_generate.py --sizes 10000 100000 --seeds 0 1 --compiled-coarse
 Writes benchmarks/results/generate.json.
 """
 
@@ -35,8 +35,9 @@ import diffmesh as dm
 n, seed, how = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
 sq = dm.unit_square()
 t1 = time.perf_counter()
-if how == "generate":
-    sol = dm.generate_mesh(sq, n, seed=seed)
+if how in ("generate", "generate-loop"):
+    solver = "loop" if how == "generate-loop" else None
+    sol = dm.generate_mesh(sq, n, seed=seed, coarse_solver=solver)
     levels = list(sol.levels)
 else:  # one level: Lloyd from the random start, the same number of steps as the coarse level
     sol = dm.optimize(dm.initial_mesh(sq, n, seed=seed), "cvt", domain=sq, max_steps=300)
@@ -84,7 +85,10 @@ def table(doc: dict) -> str:
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in doc["rows"]:
-        how = "generate_mesh" if r["how"] == "generate" else "Lloyd 300 steps, one level"
+        how = {
+            "generate": "generate_mesh",
+            "generate-loop": "generate_mesh, coarse_solver='loop'",
+        }.get(r["how"], "Lloyd 300 steps, one level")
         lines.append(
             f"| {how} | {r['n']} | {r['seed']} | {r['n_points']} | {r['NE_cvt']:.5f} | "
             f"{r['NTQ_odt']:.4f} | {r['min_angle_deg']:.1f}° / {r['max_angle_deg']:.1f}° | "
@@ -108,6 +112,11 @@ def main():
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--baseline", action="store_true", help="also one-level Lloyd (cold)")
     ap.add_argument("--no-warm", action="store_true", help="only the cold runs")
+    ap.add_argument(
+        "--compiled-coarse",
+        action="store_true",
+        help="also generate_mesh(coarse_solver='loop') cold, after each cold default run",
+    )
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     ap.add_argument(
         "--append",
@@ -126,6 +135,9 @@ def main():
         for seed in args.seeds:
             rows.append(dict(child(n, seed, "generate", "-"), cache="off (cold)"))
             print(json.dumps(rows[-1]), flush=True)
+            if args.compiled_coarse:
+                rows.append(dict(child(n, seed, "generate-loop", "-"), cache="off (cold)"))
+                print(json.dumps(rows[-1]), flush=True)
             if args.no_warm:
                 continue
             with tempfile.TemporaryDirectory() as cache:

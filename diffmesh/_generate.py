@@ -377,12 +377,29 @@ def generate_mesh(
     )
 
 
+def _retriangulated(mesh: Mesh, points, tri, nbr) -> Mesh:
+    """`mesh` with new interior points and a new triangulation of them (Triangle's
+    counter-clockwise triangles and neighbours) whose boundary edges, vertex tags and
+    segments are `mesh`'s: its boundary vertices held, so its boundary edges are the
+    constrained segments the triangulation kept."""
+    nbr = np.asarray(nbr)
+    return Mesh(
+        points=jnp.asarray(points, dtype=mesh.points.dtype),
+        triangles=jnp.asarray(tri, dtype=jnp.int32),
+        neighbors=jnp.asarray(nbr, dtype=jnp.int32),
+        constrained=jnp.asarray(nbr < 0),
+        vertex_kind=mesh.vertex_kind,
+        vertex_segment=mesh.vertex_segment,
+        segments=mesh.segments,
+    )
+
+
 def _host_level(mesh: Mesh, domain: Polygon, steps: int, delaunay: bool = False) -> Solution:
     """`host_lloyd` on `mesh` (boundary held; `delaunay`: `mesh` is Delaunay already), as
     a `Solution` whose `levels` holds its record."""
     held = np.asarray(mesh.vertex_kind) != VertexKind.INTERIOR
     given = (np.asarray(mesh.triangles), np.asarray(mesh.neighbors)) if delaunay else None
-    p, tri, k, history = host_lloyd(
+    p, tri, nbr, k, history = host_lloyd(
         domain,
         np.asarray(mesh.points),
         held,
@@ -390,7 +407,12 @@ def _host_level(mesh: Mesh, domain: Polygon, steps: int, delaunay: bool = False)
         steps=steps,
         triangulation=given,
     )
-    out = Mesh.from_arrays(p.astype(np.asarray(mesh.points).dtype), tri, domain=domain)
+    if delaunay:
+        # the same vertices, the boundary held: only the connectivity is new, and
+        # re-tagging it (`Mesh.from_arrays`, 0.5 s at 1e5) would find the same tags
+        out = _retriangulated(mesh, p, tri, nbr)
+    else:
+        out = Mesh.from_arrays(p.astype(np.asarray(mesh.points).dtype), tri, domain=domain)
     converged = k < steps or history["max_displacement"][-1] <= 1e-4 * np.sqrt(
         domain.area / p.shape[0]
     )

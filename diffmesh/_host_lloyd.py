@@ -169,7 +169,7 @@ def host_lloyd(
     steps: int,
     tol: float = 1e-4,
     triangulation: tuple[np.ndarray, np.ndarray] | None = None,
-) -> tuple[np.ndarray, np.ndarray, int, dict]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, dict]:
     """Lloyd's iteration with re-triangulation, the vertices `held` held.
 
     $p_i \\leftarrow \\int_{V_i} x\\,dx / |V_i|$ for the interior vertices, the cells
@@ -183,8 +183,8 @@ def host_lloyd(
     `(triangles, neighbours)` of `points` when they are already Delaunay (as
     `host_delaunay` returns them), to skip the first triangulation.
 
-    **Returns:** `(points, triangles, iterations run, history)`, the triangles Delaunay
-    for the returned points; `history` holds the `Solution.history` keys, entry `k`
+    **Returns:** `(points, triangles, neighbours, iterations run, history)`, the
+    triangles Delaunay for the returned points (`host_delaunay`'s); `history` holds the `Solution.history` keys, entry `k`
     after iteration `k`: `energy` $\\sum_i \\int_{V_i} |x - p_i|^2$ (the CVT energy
     for $\\rho = 1$), `grad_norm` $\\max |2 |V_i| (p_i - c_i)|$ over the interior
     vertices, `max_displacement`, `flips` (edges of the new triangulation not in the
@@ -234,4 +234,4 @@ def host_lloyd(
         step_size=np.where(np.arange(len(rows)) > 0, 1.0, 0.0),
         reset=np.zeros(len(rows), bool),
     )
-    return p, tri, k, history
+    return p, tri, nbr, k, history

@@ -51,7 +51,10 @@ linearisation:
   \\mathrm{rtol}\\,|b_i|$ entry by entry, which a sparse right-hand side (the cotangent
   of one vertex) only meets at `atol`. This one stops on the preconditioned residual,
   $\\|r\\|_{M^{-1}} \\le \\mathrm{rtol}\\,\\|b\\|_{M^{-1}} + \\mathrm{atol}$, and a solve that
-  does not get there returns NaN with a `RuntimeWarning`, never a wrong number.
+  does not get there never returns a number: it raises, naming `linear_max_steps`
+  (optimistix and lineax solve the adjoint with `throw=True`, refusing a non-finite
+  solution), or gives NaN derivatives under equinox's `EQX_ON_ERROR=nan`
+  (tests/test_implicit.py checks both).
 
 Measured: benchmarks/README.md ("Implicit differentiation").
 """

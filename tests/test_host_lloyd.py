@@ -89,7 +89,7 @@ def test_host_lloyd_descends_and_holds_the_boundary(name):
     energy = dm.CVTEnergy(domain=dom)
     values, q = [], p
     for _ in range(8):
-        q, tri, k, history = host_lloyd(dom, q, held, seg, steps=1)
+        q, tri, _, k, history = host_lloyd(dom, q, held, seg, steps=1)
         assert k == 1 and len(history["energy"]) == 2
         mesh = dm.Mesh.from_arrays(q, tri, domain=dom)
         assert (exact_orientations(q, tri) > 0).all()
@@ -104,9 +104,9 @@ def test_host_lloyd_descends_and_holds_the_boundary(name):
 def test_host_lloyd_stops_at_its_tolerance():
     sq = dm.unit_square()
     _, p, held, seg = _start(sq, 200, seed=2)
-    q, _, k, _ = host_lloyd(sq, p, held, seg, steps=10_000, tol=1e-3)
+    q, _, _, k, _ = host_lloyd(sq, p, held, seg, steps=10_000, tol=1e-3)
     assert k < 10_000
-    _, _, again, _ = host_lloyd(sq, q, held, seg, steps=10, tol=1e-3)
+    _, _, _, again, _ = host_lloyd(sq, q, held, seg, steps=10, tol=1e-3)
     assert again == 1  # already converged: one iteration to see it
 
 
@@ -114,7 +114,7 @@ def test_host_lloyd_stops_at_its_tolerance():
 def test_refine_is_the_split_flipped_to_delaunay(name):
     dom = getattr(dm, name)()
     m, p, held, seg = _start(dom, 300, seed=7)
-    q, tri, _, _ = host_lloyd(dom, p, held, seg, steps=30)
+    q, tri, _, _, _ = host_lloyd(dom, p, held, seg, steps=30)
     mesh = dm.Mesh.from_arrays(q, tri, domain=dom)
     fine = refine(mesh, dom, 2)
     flipped = mesh
@@ -143,3 +143,30 @@ def test_generate_mesh_solver_options_are_checked():
         dm.generate_mesh(sq, 100, polish_steps=-1)
     with pytest.raises(ValueError, match="`polish_steps`"):
         dm.generate_mesh(sq, 100, polish_steps=2, coarse_solver="loop")
+
+
+def test_polish_keeps_the_tags_from_arrays_would_give():
+    """The polish's mesh (`_retriangulated`: new connectivity, the old tags) is the mesh
+    `Mesh.from_arrays` builds from its points and triangles, field for field."""
+    from diffmesh._generate import _host_level
+
+    for dom in (dm.unit_square(), dm.square_with_hole()):
+        m, p, held, seg = _start(dom, 400, seed=9)
+        q, tri, _, _, _ = host_lloyd(dom, p, held, seg, steps=5)
+        mesh = dm.Mesh.from_arrays(q, tri, domain=dom)
+        polished = _host_level(mesh, dom, 3, delaunay=True).mesh
+        ref = dm.Mesh.from_arrays(
+            np.asarray(polished.points), np.asarray(polished.triangles), domain=dom
+        )
+        for field in (
+            "points",
+            "triangles",
+            "neighbors",
+            "constrained",
+            "vertex_kind",
+            "vertex_segment",
+            "segments",
+        ):
+            a, b = np.asarray(getattr(polished, field)), np.asarray(getattr(ref, field))
+            assert a.dtype == b.dtype and np.array_equal(a, b), field
+        assert dm.check_mesh(polished) == []

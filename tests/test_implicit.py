@@ -234,6 +234,49 @@ def test_linear_solve_that_does_not_converge_raises_naming_the_option(small_mesh
     assert np.all(np.isfinite(np.asarray(pts)))
 
 
+_NAN_MODE = """
+import jax, numpy as np, diffmesh as dm
+mesh = dm.initial_mesh(dm.unit_square(), 40, kind="jittered", seed=0)
+bump = lambda a: dm.GaussianBumps([[0.4, 0.6]], [0.25], [a])
+final = mesh.with_points(dm.optimized_points(mesh, dm.ODTEnergy(rho=bump(3.0))))
+f = lambda a, k: dm.optimized_points(final, dm.ODTEnergy(rho=bump(a)), linear_max_steps=k)
+i = int(np.flatnonzero(np.asarray(final.vertex_kind) == dm.VertexKind.INTERIOR)[0])
+out = {}
+for k in (2, 10_000):
+    out[f"jvp{k}"] = np.asarray(jax.jvp(lambda a: f(a, k), (3.0,), (1.0,))[1])
+    out[f"grad{k}"] = np.asarray(jax.grad(lambda a: f(a, k)[i, 0])(3.0))
+    out[f"points{k}"] = np.asarray(f(3.0, k))
+np.savez(OUT, **out)
+"""
+
+
+def test_equinox_nan_mode_gives_nan_derivatives(tmp_path):
+    """With `EQX_ON_ERROR=nan` (equinox's switch for every check inside `jit`) the
+    derivative whose CG stopped short is NaN in forward and reverse mode, never a
+    number; with enough iterations the same program gives finite derivatives; the
+    points are finite either way. (By default the same solve raises, naming
+    `linear_max_steps`: the test above.)"""
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "nan.npz"
+    env = dict(os.environ, EQX_ON_ERROR="nan", JAX_ENABLE_X64="1")
+    subprocess.run(
+        [sys.executable, "-c", _NAN_MODE.replace("OUT", repr(str(out)))], check=True, env=env
+    )
+    r = np.load(out)
+    interior = np.asarray(
+        dm.initial_mesh(dm.unit_square(), 40, kind="jittered", seed=0).vertex_kind
+    ) == K.INTERIOR
+    assert np.isnan(r["jvp2"][interior]).all() and np.isnan(r["grad2"])
+    assert np.isfinite(r["jvp10000"]).all() and np.isfinite(r["grad10000"])
+    assert np.abs(r["jvp10000"]).max() > 0
+    assert np.isfinite(r["points2"]).all()
+    # the forward Newton steps' CG is truncated there too; both converge (rtol 1e-8)
+    np.testing.assert_allclose(r["points2"], r["points10000"], atol=1e-8)
+
+
 def test_forward_failure_raises_or_returns_its_result(small_mesh):
     energy = dm.ODTEnergy(rho=_bump(3.0))
     with pytest.raises(Exception, match="max_steps"):
