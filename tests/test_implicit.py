@@ -266,9 +266,10 @@ def test_equinox_nan_mode_gives_nan_derivatives(tmp_path):
         [sys.executable, "-c", _NAN_MODE.replace("OUT", repr(str(out)))], check=True, env=env
     )
     r = np.load(out)
-    interior = np.asarray(
-        dm.initial_mesh(dm.unit_square(), 40, kind="jittered", seed=0).vertex_kind
-    ) == K.INTERIOR
+    interior = (
+        np.asarray(dm.initial_mesh(dm.unit_square(), 40, kind="jittered", seed=0).vertex_kind)
+        == K.INTERIOR
+    )
     assert np.isnan(r["jvp2"][interior]).all() and np.isnan(r["grad2"])
     assert np.isfinite(r["jvp10000"]).all() and np.isfinite(r["grad10000"])
     assert np.abs(r["jvp10000"]).max() > 0
