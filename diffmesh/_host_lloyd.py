@@ -184,8 +184,8 @@ def host_lloyd(
     `host_delaunay` returns them), to skip the first triangulation.
 
     **Returns:** `(points, triangles, neighbours, iterations run, history)`, the
-    triangles Delaunay for the returned points (`host_delaunay`'s); `history` holds the `Solution.history` keys, entry `k`
-    after iteration `k`: `energy` $\\sum_i \\int_{V_i} |x - p_i|^2$ (the CVT energy
+    triangles Delaunay for the returned points (`host_delaunay`'s); `history` holds the
+    `Solution.history` keys, entry `k` after iteration `k`: `energy` $\\sum_i \\int_{V_i} |x - p_i|^2$ (the CVT energy
     for $\\rho = 1$), `grad_norm` $\\max |2 |V_i| (p_i - c_i)|$ over the interior
     vertices, `max_displacement`, `flips` (edges of the new triangulation not in the
     old), `min_angle_deg`, `n_inverted` (0: each triangulation is fresh), `step_size`

@@ -52,12 +52,14 @@ def test_cell_moments_are_the_clipped_voronoi_cells(name, seed):
         np.testing.assert_allclose(moment[inner] / area[inner, None], centroid[inner], atol=1e-14)
         # every cell, the boundary ones too (the mirror oracle cannot take a site on the
         # boundary): they tile the domain, and their second moments sum to the clipped
-        # CVT energy as JAX's `CVTEnergy` computes it
+        # CVT energy as JAX's `CVTEnergy` computes it (on the square: the disk's 64-gon
+        # clip compiles for a minute; the descent test below checks the L-shape and the
+        # square with a hole)
         assert area.sum() == pytest.approx(sq.area, rel=1e-13)
-        mesh = dm.Mesh.from_arrays(q, tri, domain=sq)
-        assert second.sum() == pytest.approx(
-            float(dm.CVTEnergy(domain=sq)(mesh.points, mesh)), rel=1e-12
-        )
+        if name == "unit_square":
+            mesh = dm.Mesh.from_arrays(q, tri, domain=sq)
+            e = float(dm.CVTEnergy(domain=sq)(mesh.points, mesh))
+            assert second.sum() == pytest.approx(e, rel=1e-12)
     assert _n_cut(p, *host_delaunay(sq, p, seg)) > 0  # the random start exercises the cut
 
 
