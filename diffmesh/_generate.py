@@ -18,7 +18,7 @@ import numpy as np
 from ._density import Uniform, as_density, check_density
 from ._domain import Polygon
 from ._geometry import is_padding
-from ._host_lloyd import host_delaunay, host_lloyd
+from ._host_lloyd import host_angles, host_delaunay, host_lloyd
 from ._initial import initial_mesh
 from ._mesh import Mesh, VertexKind
 from ._solution import Result, Solution
@@ -28,9 +28,10 @@ from ._solve import default_method, optimize
 __all__ = ["coarse_start", "generate_mesh", "split_uniform"]
 
 
-def _split_arrays(points: np.ndarray, tri: np.ndarray, boundary: np.ndarray):
+def _split_arrays(points: np.ndarray, tri: np.ndarray, boundary: np.ndarray | None = None):
     """`split_uniform` on host arrays: `(points, triangles, boundary edges)` after one
-    1:4 split, the boundary edges (directed, interior on the left) halved in place."""
+    1:4 split, the `boundary` edges (directed, interior on the left) halved in place
+    (`None` when not given)."""
     n = points.shape[0]
     # edge opposite corner k: (k+1, k+2), as one int64 key
     e = np.stack([tri[:, [1, 2]], tri[:, [2, 0]], tri[:, [0, 1]]], axis=1).reshape(-1, 2)
@@ -48,6 +49,8 @@ def _split_arrays(points: np.ndarray, tri: np.ndarray, boundary: np.ndarray):
             np.stack([ma, mb, mc], axis=1),
         ]
     )
+    if boundary is None:
+        return new, children, None
     bk = np.minimum(boundary[:, 0], boundary[:, 1]) * n + np.maximum(boundary[:, 0], boundary[:, 1])
     bm = n + np.searchsorted(uniq, bk)
     halves = np.stack([np.stack([boundary[:, 0], bm], 1), np.stack([bm, boundary[:, 1]], 1)], 1)
@@ -68,7 +71,7 @@ def split_uniform(mesh: Mesh, domain: Polygon | None = None) -> Mesh:
     """
     p = np.asarray(mesh.points, dtype=np.float64)
     tri = np.asarray(mesh.triangles, dtype=np.int64)
-    points, children, _ = _split_arrays(p, tri, mesh.boundary_edges())
+    points, children, _ = _split_arrays(p, tri)
     fixed = None
     if domain is None:
         fixed = np.flatnonzero(np.asarray(mesh.vertex_kind) == VertexKind.FIXED)
@@ -399,7 +402,7 @@ def _host_level(mesh: Mesh, domain: Polygon, steps: int, delaunay: bool = False)
     a `Solution` whose `levels` holds its record."""
     held = np.asarray(mesh.vertex_kind) != VertexKind.INTERIOR
     given = (np.asarray(mesh.triangles), np.asarray(mesh.neighbors)) if delaunay else None
-    p, tri, nbr, k, history = host_lloyd(
+    p, tri, nbr, converged, history = host_lloyd(
         domain,
         np.asarray(mesh.points),
         held,
@@ -413,9 +416,7 @@ def _host_level(mesh: Mesh, domain: Polygon, steps: int, delaunay: bool = False)
         out = _retriangulated(mesh, p, tri, nbr)
     else:
         out = Mesh.from_arrays(p.astype(np.asarray(mesh.points).dtype), tri, domain=domain)
-    converged = k < steps or history["max_displacement"][-1] <= 1e-4 * np.sqrt(
-        domain.area / p.shape[0]
-    )
+    k = len(history["energy"]) - 1
     result = Result.SUCCESSFUL if converged else Result.MAX_STEPS_REACHED
     record = dict(n_points=out.n_points, n_steps=k, result=result.name.lower(), solver="host-lloyd")
     return Solution(mesh=out, result=int(result), n_steps=k, history=history, levels=(record,))
@@ -425,27 +426,13 @@ MIN_ANGLE, MAX_ANGLE = 30.0, 120.0
 """The angle target `generate_mesh` reports on (degrees; issue 12's)."""
 
 
-def _angle_extremes(mesh: Mesh) -> tuple[float, float]:
-    """Smallest and largest angle in degrees, on the host (no compilation), padding left
-    out."""
-    tri = np.asarray(mesh.triangles)
-    tri = tri[~is_padding(tri)]
-    p = np.asarray(mesh.points, dtype=np.float64)[tri]
-    ang = []
-    for k in range(3):
-        u = p[:, (k + 1) % 3] - p[:, k]
-        v = p[:, (k + 2) % 3] - p[:, k]
-        cross = np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0])
-        ang.append(np.degrees(np.arctan2(cross, (u * v).sum(1))))
-    ang = np.stack(ang, 1)
-    return float(ang.min()), float(ang.max())
-
-
 def angle_report(mesh: Mesh, domain: Polygon) -> dict:
     """`{min_angle_deg, max_angle_deg, met, reason}` of `mesh` against the target
     [`MIN_ANGLE`, `MAX_ANGLE`]; `reason` (None when met) names a domain corner sharper
     than `MIN_ANGLE`, which no mesh can meet, before anything else."""
-    lo, hi = _angle_extremes(mesh)
+    tri = np.asarray(mesh.triangles)
+    ang = host_angles(np.asarray(mesh.points), tri[~is_padding(tri)])  # nothing compiled
+    lo, hi = float(ang.min()), float(ang.max())
     met = lo >= MIN_ANGLE and hi <= MAX_ANGLE
     reason = None
     corners = domain.corner_angles()

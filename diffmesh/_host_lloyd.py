@@ -1,4 +1,4 @@
-"""Lloyd's iteration on the host (NumPy, SciPy's Qhull or Triangle): the coarse level of
+"""Lloyd's iteration on the host (NumPy and Triangle): the coarse level of
 `generate_mesh`, which then compiles nothing.
 
 Why on the host: at the coarse level (about 1,500 vertices) one jit-compiled loop costs
@@ -20,13 +20,12 @@ tessellation"), boundary vertices held.
 from __future__ import annotations
 
 import numpy as np
-import triangle as triangle_lib
 
 from ._domain import Polygon
-from ._initial import _hole_markers
+from ._initial import triangle_output
 
 
-__all__ = ["host_delaunay", "host_lloyd"]
+__all__ = ["cell_moments", "host_angles", "host_delaunay", "host_lloyd"]
 
 
 def host_delaunay(
@@ -37,10 +36,7 @@ def host_delaunay(
     1,600 points: 1.2 against 6.2 ms). **Returns:** `(triangles, neighbours)`, both
     `(n_triangles, 3)`: counter-clockwise triangles, and the triangle across the edge
     opposite each corner (-1 on the boundary)."""
-    data = {"vertices": np.array(points, np.float64), "segments": np.array(segments)}
-    if domain.holes:
-        data["holes"] = _hole_markers(domain)
-    out = triangle_lib.triangulate(data, "pQn")
+    out = triangle_output(domain, points, segments, "pQn")
     if out["vertices"].shape[0] != points.shape[0]:
         raise ValueError("Triangle inserted points into the constrained triangulation.")
     return np.asarray(out["triangles"], np.int64), np.asarray(out["neighbors"], np.int64)
@@ -134,13 +130,15 @@ def cell_moments(
     return area, moment, second
 
 
-def _min_angle(points: np.ndarray, tri: np.ndarray) -> float:
-    p = points[tri]
-    lo = np.inf
+def host_angles(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """The angles of the triangles `tri` in degrees, `(n_triangles, 3)` (host NumPy; the
+    angle at corner k in column k)."""
+    p = np.asarray(points, dtype=np.float64)[tri]
+    ang = []
     for k in range(3):
         u, w = p[:, (k + 1) % 3] - p[:, k], p[:, (k + 2) % 3] - p[:, k]
-        lo = min(lo, float(np.arctan2(np.abs(_cross(u, w)), (u * w).sum(1)).min()))
-    return float(np.degrees(lo))
+        ang.append(np.arctan2(np.abs(_cross(u, w)), (u * w).sum(1)))
+    return np.degrees(np.stack(ang, 1))
 
 
 def _edge_keys(tri: np.ndarray, n: int) -> np.ndarray:
@@ -169,7 +167,7 @@ def host_lloyd(
     steps: int,
     tol: float = 1e-4,
     triangulation: tuple[np.ndarray, np.ndarray] | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, dict]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool, dict]:
     """Lloyd's iteration with re-triangulation, the vertices `held` held.
 
     $p_i \\leftarrow \\int_{V_i} x\\,dx / |V_i|$ for the interior vertices, the cells
@@ -183,9 +181,10 @@ def host_lloyd(
     `(triangles, neighbours)` of `points` when they are already Delaunay (as
     `host_delaunay` returns them), to skip the first triangulation.
 
-    **Returns:** `(points, triangles, neighbours, iterations run, history)`, the
-    triangles Delaunay for the returned points (`host_delaunay`'s); `history` holds the
-    `Solution.history` keys, entry `k` after iteration `k`: `energy` $\\sum_i \\int_{V_i} |x - p_i|^2$ (the CVT energy
+    **Returns:** `(points, triangles, neighbours, converged, history)`, the triangles
+    Delaunay for the returned points (`host_delaunay`'s), `converged` whether the `tol`
+    test stopped it; `history` holds the `Solution.history` keys (one entry more than
+    the iterations run), entry `k` after iteration `k`: `energy` $\\sum_i \\int_{V_i} |x - p_i|^2$ (the CVT energy
     for $\\rho = 1$), `grad_norm` $\\max |2 |V_i| (p_i - c_i)|$ over the interior
     vertices, `max_displacement`, `flips` (edges of the new triangulation not in the
     old), `min_angle_deg`, `n_inverted` (0: each triangulation is fresh), `step_size`
@@ -203,15 +202,22 @@ def host_lloyd(
     def record(area, moment, second, move, flips):
         c = moment[inner] / area[inner, None]
         g = 2.0 * area[inner, None] * (p[inner] - c)
-        rows.append((second.sum(), np.abs(g).max(initial=0.0), move, flips, _min_angle(p, tri)))
+        rows.append(
+            (
+                second.sum(),
+                np.abs(g).max(initial=0.0),
+                move,
+                flips,
+                float(host_angles(p, tri).min()),
+            )
+        )
         return c
 
     area, moment, second = cell_moments(p, tri, nbr)
     centroid = record(area, moment, second, 0.0, 0)
     keys = _edge_keys(tri, n)
-    k = 0
-    while k < steps:
-        k += 1
+    converged = False
+    for _ in range(steps):
         ok = np.isfinite(centroid).all(1) & domain.contains(centroid)
         new = np.where(ok[:, None], centroid, p[inner])
         move = float(np.abs(new - p[inner]).max(initial=0.0))
@@ -222,6 +228,7 @@ def host_lloyd(
         area, moment, second = cell_moments(p, tri, nbr)
         centroid = record(area, moment, second, move, flips)
         if move <= tol * h:
+            converged = True
             break
     cols = np.asarray(rows, dtype=np.float64).T
     history = dict(
@@ -234,4 +241,4 @@ def host_lloyd(
         step_size=np.where(np.arange(len(rows)) > 0, 1.0, 0.0),
         reset=np.zeros(len(rows), bool),
     )
-    return p, tri, nbr, k, history
+    return p, tri, nbr, converged, history

@@ -80,11 +80,17 @@ def _hole_markers(domain: Polygon) -> np.ndarray:
     return np.asarray(marks, dtype=np.float64).reshape(-1, 2)
 
 
-def _triangulate(domain: Polygon, vertices, segments, opts: str):
-    data = {"vertices": vertices, "segments": segments}
+def triangle_output(domain: Polygon, vertices, segments, opts: str) -> dict:
+    """Triangle's output dict for `vertices` and boundary `segments` in `domain` (its
+    holes marked), with switches `opts`."""
+    data = {"vertices": np.array(vertices, np.float64), "segments": np.array(segments)}
     if domain.holes:
         data["holes"] = _hole_markers(domain)
-    out = triangle_lib.triangulate(data, opts)
+    return triangle_lib.triangulate(data, opts)
+
+
+def _triangulate(domain: Polygon, vertices, segments, opts: str):
+    out = triangle_output(domain, vertices, segments, opts)
     return np.asarray(out["vertices"], dtype=np.float64), np.asarray(out["triangles"])
 
 

@@ -7,6 +7,8 @@ Oracles: scipy's Voronoi diagram of the sites and their mirror images
 descent, and Lawson flips (`flip_to_delaunay`) for the triangulation after a split.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 from helpers import clipped_voronoi_moments, exact_orientations, tri_set
@@ -91,8 +93,8 @@ def test_host_lloyd_descends_and_holds_the_boundary(name):
     energy = dm.CVTEnergy(domain=dom)
     values, q = [], p
     for _ in range(8):
-        q, tri, _, k, history = host_lloyd(dom, q, held, seg, steps=1)
-        assert k == 1 and len(history["energy"]) == 2
+        q, tri, _, _, history = host_lloyd(dom, q, held, seg, steps=1)
+        assert len(history["energy"]) == 2  # one iteration
         mesh = dm.Mesh.from_arrays(q, tri, domain=dom)
         assert (exact_orientations(q, tri) > 0).all()
         assert int(dm.count_illegal(mesh)) == 0
@@ -106,10 +108,10 @@ def test_host_lloyd_descends_and_holds_the_boundary(name):
 def test_host_lloyd_stops_at_its_tolerance():
     sq = dm.unit_square()
     _, p, held, seg = _start(sq, 200, seed=2)
-    q, _, _, k, _ = host_lloyd(sq, p, held, seg, steps=10_000, tol=1e-3)
-    assert k < 10_000
-    _, _, _, again, _ = host_lloyd(sq, q, held, seg, steps=10, tol=1e-3)
-    assert again == 1  # already converged: one iteration to see it
+    q, _, _, converged, history = host_lloyd(sq, p, held, seg, steps=10_000, tol=1e-3)
+    assert converged and len(history["energy"]) - 1 < 10_000
+    _, _, _, again, history = host_lloyd(sq, q, held, seg, steps=10, tol=1e-3)
+    assert again and len(history["energy"]) - 1 == 1  # converged: one iteration to see it
 
 
 @pytest.mark.parametrize("name", ["unit_square", "l_shape", "square_with_hole"])
@@ -160,15 +162,7 @@ def test_polish_keeps_the_tags_from_arrays_would_give():
         ref = dm.Mesh.from_arrays(
             np.asarray(polished.points), np.asarray(polished.triangles), domain=dom
         )
-        for field in (
-            "points",
-            "triangles",
-            "neighbors",
-            "constrained",
-            "vertex_kind",
-            "vertex_segment",
-            "segments",
-        ):
+        for field in (f.name for f in dataclasses.fields(polished)):
             a, b = np.asarray(getattr(polished, field)), np.asarray(getattr(ref, field))
             assert a.dtype == b.dtype and np.array_equal(a, b), field
         assert dm.check_mesh(polished) == []
