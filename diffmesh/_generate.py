@@ -18,9 +18,10 @@ import numpy as np
 from ._density import Uniform, as_density, check_density
 from ._domain import Polygon
 from ._geometry import is_padding
-from ._host_lloyd import host_angles, host_delaunay, host_lloyd
+from ._host_lloyd import host_delaunay, host_lloyd
 from ._initial import initial_mesh
 from ._mesh import Mesh, VertexKind
+from ._metrics import host_angles
 from ._solution import Result, Solution
 from ._solve import default_method, optimize
 

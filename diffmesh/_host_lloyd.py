@@ -23,9 +23,10 @@ import numpy as np
 
 from ._domain import Polygon
 from ._initial import triangle_output
+from ._metrics import host_angles
 
 
-__all__ = ["cell_moments", "host_angles", "host_delaunay", "host_lloyd"]
+__all__ = ["cell_moments", "host_delaunay", "host_lloyd"]
 
 
 def host_delaunay(
@@ -128,17 +129,6 @@ def cell_moments(
         moment[:, 1] += np.bincount(at, m_y, n)
         second += np.bincount(at, s_k, n)
     return area, moment, second
-
-
-def host_angles(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """The angles of the triangles `tri` in degrees, `(n_triangles, 3)` (host NumPy; the
-    angle at corner k in column k)."""
-    p = np.asarray(points, dtype=np.float64)[tri]
-    ang = []
-    for k in range(3):
-        u, w = p[:, (k + 1) % 3] - p[:, k], p[:, (k + 2) % 3] - p[:, k]
-        ang.append(np.arctan2(np.abs(_cross(u, w)), (u * w).sum(1)))
-    return np.degrees(np.stack(ang, 1))
 
 
 def _edge_keys(tri: np.ndarray, n: int) -> np.ndarray:

@@ -248,3 +248,16 @@ def _quality(mesh):
         "min_radius_ratio": jnp.min(rr, where=real, initial=jnp.inf),
         "n_inverted": count_inverted(mesh),
     }
+
+
+def host_angles(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """The angles of the triangles `tri` in degrees, `(n_triangles, 3)`, on the host in
+    NumPy (the angle at corner k in column k): for host-side reports and figures, which
+    would otherwise compile a program for one evaluation."""
+    p = np.asarray(points, dtype=np.float64)[tri]
+    ang = []
+    for k in range(3):
+        u, w = p[:, (k + 1) % 3] - p[:, k], p[:, (k + 2) % 3] - p[:, k]
+        cross = u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]
+        ang.append(np.arctan2(np.abs(cross), (u * w).sum(1)))
+    return np.degrees(np.stack(ang, 1))

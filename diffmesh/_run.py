@@ -9,6 +9,7 @@ import io as _io
 import json
 import os
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
@@ -23,7 +24,7 @@ from ._metrics import mesh_quality
 from ._options import SolverOptions
 from ._solution import HISTORY_KEYS, Result, Solution
 from ._solve import default_method, drive, make_optimizer, warm_start, with_stages
-from .io import write_mesh, write_text_atomic
+from .io import write_bytes_atomic, write_mesh, write_text_atomic
 
 
 METRIC_KEYS = (
@@ -229,21 +230,25 @@ def run_experiment(
     mesh, kwargs = build_start(cfg)
     write_mesh(out / "initial.vtu", mesh)
     s = cfg.solver
-    if cfg.mesh.kind == "multilevel":
-        sol, interrupted = _generate(cfg, kwargs, stop)
-    else:
-        sol, interrupted = optimize(
-            mesh,
-            s.energy,
-            s.method,
-            **kwargs,
-            chunk=int(s.chunk),
-            progress=progress,
-            stop=stop,
-            checkpoint_every=every,
-            checkpoint_dir=out if every is not None else None,
-            resume=out / CHECKPOINT_NAME if resume else False,
-        )
+    # the initial figure is drawn on a worker thread while the loop compiles (XLA holds
+    # no GIL while it compiles); it is written at the end, and only if the run finished
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        initial_png = pool.submit(_initial_png, mesh) if cfg.output.figures else None
+        if cfg.mesh.kind == "multilevel":
+            sol, interrupted = _generate(cfg, kwargs, stop)
+        else:
+            sol, interrupted = optimize(
+                mesh,
+                s.energy,
+                s.method,
+                **kwargs,
+                chunk=int(s.chunk),
+                progress=progress,
+                stop=stop,
+                checkpoint_every=every,
+                checkpoint_dir=out if every is not None else None,
+                resume=out / CHECKPOINT_NAME if resume else False,
+            )
     h = sol.history
     quality = mesh_quality(sol.mesh)
     metrics = {
@@ -272,24 +277,25 @@ def run_experiment(
         metrics["angle_target"] = dict(sol.quality)
     write_mesh(out / "mesh.vtu", sol.mesh)
     write_text_atomic(out / "history.csv", history_csv(h))
-    if cfg.output.figures and not interrupted:  # an interrupted run stops quickly
-        from ._plot import plot_mesh
+    if initial_png is not None and not interrupted:  # an interrupted run stops quickly
+        from ._plot import mesh_png
 
         label = f"{s.energy.upper()} {metrics['method']}"
-        before = mesh_quality(mesh)
-        plot_mesh(
-            mesh,
-            out / "initial.png",
-            title=f"initial mesh: {mesh.n_points} vertices, min angle {before['min_angle_deg']:.1f}°",
-        )
-        plot_mesh(
-            sol.mesh,
-            out / "mesh.png",
-            title=f"{label} after {sol.n_steps} iterations: min angle {quality['min_angle_deg']:.1f}°",
-        )
+        title = f"{label} after {sol.n_steps} iterations: min angle {quality['min_angle_deg']:.1f}°"
+        write_bytes_atomic(out / "initial.png", initial_png.result())
+        write_bytes_atomic(out / "mesh.png", mesh_png(sol.mesh.points, sol.mesh.triangles, title))
     # last: a folder with metrics.json is a run that ended (finished or interrupted)
     write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     return metrics, out
+
+
+def _initial_png(mesh) -> bytes:
+    from ._plot import mesh_png
+
+    # `mesh_quality` here also compiles its program for the final mesh (same shapes)
+    before = mesh_quality(mesh)
+    title = f"initial mesh: {mesh.n_points} vertices, min angle {before['min_angle_deg']:.1f}°"
+    return mesh_png(mesh.points, mesh.triangles, title)
 
 
 def _generate(cfg, kwargs, stop):

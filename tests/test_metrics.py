@@ -27,6 +27,34 @@ def test_angles_and_ratios():
     assert float(dm.max_angle(OBTUSE, degrees=True)) > 90
 
 
+def test_host_angles_equal_the_compiled_angles():
+    # the host copy serves reports and figures; the compiled `angles` is its oracle,
+    # on hand-drawn triangles (right, obtuse, nearly flat) and a random mesh
+    from diffmesh._metrics import host_angles
+
+    flat = one([[0, 0], [1, 0], [0.5, 1e-9]])
+    for m in (EQUI, RIGHT, OBTUSE, flat, dm.initial_mesh(dm.unit_square(), 300, seed=5)):
+        got = host_angles(np.asarray(m.points), np.asarray(m.triangles))
+        np.testing.assert_allclose(got, np.asarray(dm.angles(m, degrees=True)), atol=1e-9)
+
+
+def test_the_threaded_figure_is_plot_meshs_figure(tmp_path):
+    # `mesh_png` (no pyplot, drawn on a worker thread by `diffmesh run`) must draw what
+    # the public `plot_mesh` saves: the same pixels
+    import io
+
+    import matplotlib.image
+
+    from diffmesh._plot import mesh_png
+
+    m = dm.initial_mesh(dm.unit_square(), 200, seed=2)
+    dm.plot_mesh(m, tmp_path / "a.png", title="t")
+    ours = matplotlib.image.imread(io.BytesIO(mesh_png(m.points, m.triangles, "t")))
+    theirs = matplotlib.image.imread(tmp_path / "a.png")
+    assert ours.shape == theirs.shape and ours.shape[0] > 100
+    np.testing.assert_array_equal(ours, theirs)
+
+
 def test_areas_lengths_circumradius():
     assert float(dm.triangle_areas(RIGHT)[0]) == pytest.approx(1.0)
     assert np.allclose(np.sort(np.asarray(dm.edge_lengths(RIGHT))[0]), [1, 2, np.sqrt(5)])
