@@ -9,7 +9,10 @@ convex domain $\\Omega$, one half-plane at a time (Sutherland–Hodgman).
 Static shapes: every cell is a polygon with a fixed number of vertex slots, padded by
 repeating its last vertex (zero-length edges change no integral). A vertex whose degree
 exceeds `max_degree` cannot be represented; it is flagged in `VoronoiCells.overflow` and the
-energies refuse such a mesh (`eqx.error_if`) instead of returning a wrong value.
+energies refuse such a mesh instead of returning a wrong value: a `ValueError` before
+compiling when the connectivity is concrete (`CVTEnergy._host_checked`, which keeps host
+callbacks out of the program, so the persistent cache can hold it), `eqx.error_if` inside
+a program whose triangles are traced.
 
 The construction assumes the mesh is Delaunay (flip first): on a non-Delaunay mesh the
 circumcenter chain is not the Voronoi cell.

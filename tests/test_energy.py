@@ -640,6 +640,40 @@ def test_degree_overflow_is_an_error_under_jit():
     assert float(dm.CVTEnergy().value(mesh)) == pytest.approx(wide, rel=1e-12)
 
 
+def _primitives(jaxpr):
+    """Every primitive name in a jaxpr, sub-jaxprs (jit, cond, while) included."""
+    jaxpr = getattr(jaxpr, "jaxpr", jaxpr)  # a ClosedJaxpr's own
+    names = set()
+    for eqn in jaxpr.eqns:
+        names.add(eqn.primitive.name)
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            names |= _primitives(sub)
+    return names
+
+
+def test_degree_bound_is_checked_on_the_host_for_a_concrete_mesh():
+    # the compiled energy of a concrete connectivity holds no host callback, so JAX's
+    # persistent compilation cache keeps it; the bound is still enforced
+    t = np.linspace(0, 2 * np.pi, 11)[:-1]
+    ring = np.stack([np.cos(t), np.sin(t)], 1)
+    pts = np.vstack([[0.0, 0.0], ring])
+    tris = [[0, 1 + i, 1 + (i + 1) % 10] for i in range(10)]
+    mesh = dm.Mesh.from_arrays(pts, tris)  # vertex 0 has degree 10
+    with pytest.raises(ValueError, match="10 incident triangles.*max_degree=8"):
+        dm.CVTEnergy(max_degree=8, algorithm="polygon").value(mesh)
+    energy = dm.CVTEnergy(max_degree=10, algorithm="polygon")
+    with_check = _primitives(jax.make_jaxpr(lambda p: energy(p, mesh))(mesh.points))
+    assert not {n for n in with_check if "callback" in n}, with_check
+    # traced connectivity: the check stays in the program (test_degree_overflow_is_...)
+    traced = _primitives(jax.make_jaxpr(lambda m: energy.value(m))(mesh))
+    assert {n for n in traced if "callback" in n}
+    # "auto" on a covered convex domain: the fan serves, whatever the degree
+    decagon = dm.Polygon(ring)
+    auto = dm.CVTEnergy(domain=decagon, max_degree=8)
+    exact = dm.CVTEnergy(domain=decagon, algorithm="polygon", max_degree=10)
+    assert float(auto.value(mesh)) == pytest.approx(float(exact.value(mesh)), rel=1e-12)
+
+
 def test_energies_compile_once_and_vmap():
     meshes = [square_mesh(100, s, kind="jittered") for s in range(3)]
     shapes = {(m.n_points, m.n_triangles) for m in meshes}

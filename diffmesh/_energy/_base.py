@@ -58,7 +58,23 @@ def energy_entry_point(method):
         dtype = (x.points if isinstance(x, Mesh) else jnp.asarray(x)).dtype
         return method(cast_floating(self, dtype), x, *args, **kwargs)
 
-    return eqx.filter_jit(wrapper)
+    compiled = eqx.filter_jit(wrapper)
+
+    @functools.wraps(method)
+    def entry(self, x, *args, **kwargs):
+        # host checks of the connectivity first, outside the compiled program
+        # (`AbstractEnergy._host_checked`)
+        mesh = x if isinstance(x, Mesh) else (args[0] if args else kwargs.get("mesh"))
+        return compiled(self._host_checked(mesh), x, *args, **kwargs)
+
+    return entry
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _max_vertex_degree(triangles, n_points: int):
+    """The largest number of (non-padding) triangles at one vertex."""
+    v = jnp.where(is_padding(triangles)[:, None], n_points, triangles).reshape(-1)
+    return jnp.max(jnp.zeros(n_points, jnp.int32).at[v].add(1, mode="drop"))
 
 
 def _traced(mesh) -> bool:
@@ -178,6 +194,15 @@ class AbstractEnergy(eqx.Module):
 
     def check(self, mesh: Mesh) -> None:
         """Energy-specific host-side checks, run last by `validate` (default: none)."""
+
+    def _host_checked(self, mesh) -> AbstractEnergy:
+        """This energy, or a copy that knows what a check of `mesh`'s concrete
+        connectivity proved, before an evaluation entry point compiles (default: itself).
+
+        Why: a check inside the program (`eqx.error_if`) is a host callback, and JAX's
+        persistent compilation cache keeps no program with one, so every process compiled
+        such an energy again (measured: 218 s of compilation per run of the test suite)."""
+        return self
 
     @property
     def degree(self) -> int:
@@ -331,6 +356,7 @@ class CVTEnergy(AbstractEnergy):
     max_degree: int = eqx.field(static=True)
     quad_degree: int = eqx.field(static=True)
     clip_capacity: int | None = eqx.field(static=True)
+    _degrees_fit: bool = eqx.field(static=True)
 
     fixed_point_method: ClassVar[str | None] = "cvt-lloyd"
     # from random starts lower and better shaped than Lloyd (`default_method`)
@@ -371,6 +397,7 @@ class CVTEnergy(AbstractEnergy):
         self.max_degree = max_degree
         self.quad_degree = _quad_degree(quad_degree, degree, 4)
         self.clip_capacity = clip_capacity
+        self._degrees_fit = False
 
     # -- which algorithm ---------------------------------------------------------------
 
@@ -400,14 +427,42 @@ class CVTEnergy(AbstractEnergy):
         object.__setattr__(out, "algorithm", "fan" if fan else "polygon")
         return out
 
+    def _host_checked(self, mesh):
+        """The polygon algorithm's degree bound on a concrete connectivity: a copy that
+        skips the in-program check when every vertex degree fits `max_degree`; a
+        `ValueError` when it does not and the polygon algorithm is the one asked for.
+        Under `jit` or `vmap` (traced triangles), and for `"auto"` with a vertex over the
+        bound (only a runtime test knows whether the fan serves), the check stays in the
+        program (`eqx.error_if`)."""
+        if self._degrees_fit or self.clip is not None or mesh is None:
+            return self
+        if isinstance(mesh.triangles, jax.core.Tracer):
+            return self
+        with jax.ensure_compile_time_eval():  # concrete under a caller's trace too
+            top = int(_max_vertex_degree(mesh.triangles, mesh.n_points))
+        if top > self.max_degree:
+            if self.algorithm == "polygon":
+                raise ValueError(
+                    f"a vertex of `mesh` has {top} incident triangles, more than "
+                    f"CVTEnergy.max_degree={self.max_degree} of the polygon algorithm; "
+                    "pass a larger `max_degree`."
+                )
+            return self
+        out = copy.copy(self)
+        object.__setattr__(out, "_degrees_fit", True)
+        return out
+
+    def _no_overflow(self, x, cells, message):
+        if self._degrees_fit:  # `_host_checked` proved it: no host callback in the program
+            return x
+        return eqx.error_if(x, jnp.any(cells.overflow), message)
+
     def _polygon_terms(self, points, mesh):
         cells, mass, centroid, energy = cvt_terms(
             points, mesh, self.rho, self.edges, self.max_degree, self.quad_degree
         )
-        energy = eqx.error_if(
-            energy,
-            jnp.any(cells.overflow),
-            "a vertex has more incident triangles than CVTEnergy.max_degree",
+        energy = self._no_overflow(
+            energy, cells, "a vertex has more incident triangles than CVTEnergy.max_degree"
         )
         return cells, mass, centroid, energy
 
@@ -469,8 +524,8 @@ class CVTEnergy(AbstractEnergy):
         cells = cvt_terms(
             mesh.points, mesh, self.rho, self.edges, self.max_degree, self.quad_degree
         )[0]
-        return eqx.error_if(
-            cells, jnp.any(cells.overflow), "a vertex has more incident triangles than max_degree"
+        return self._no_overflow(
+            cells, cells, "a vertex has more incident triangles than max_degree"
         )
 
     def gradient(self, mesh: Mesh) -> Float[Array, "n_points 2"]:
