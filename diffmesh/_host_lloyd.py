@@ -26,7 +26,7 @@ from ._initial import triangle_output
 from ._metrics import host_angles
 
 
-__all__ = ["cell_moments", "host_delaunay", "host_lloyd"]
+__all__ = ["cell_moments", "host_cvt_evaluation", "host_delaunay", "host_lloyd"]
 
 
 def host_delaunay(
@@ -129,6 +129,46 @@ def cell_moments(
         moment[:, 1] += np.bincount(at, m_y, n)
         second += np.bincount(at, s_k, n)
     return area, moment, second
+
+
+def host_cvt_evaluation(
+    points: np.ndarray, tri: np.ndarray, nbr: np.ndarray, edges: np.ndarray
+) -> tuple[float, np.ndarray, np.ndarray] | None:
+    """The CVT energy for $\\rho = 1$ on a convex domain, its gradient
+    $2 m_i (p_i - c_i)$ and the centroids $c_i$, from `cell_moments`, when they are
+    exactly the fan algorithm's (`CVTEnergy`): `(energy, gradient (n, 2), centroid
+    (n, 2))`, or `None` when they may not be.
+
+    The fan clips the pieces of a triangle whose circumcentre leaves $\\Omega$ to
+    $\\Omega$; `cell_moments` cuts them at the triangle's own boundary edge. The two agree
+    when that circumcentre lies beyond one of the triangle's boundary edges: the cut
+    pieces lie in the triangle, so in $\\Omega$, and a convex $\\Omega$ lies on the inner
+    side of each of its edges. Any other circumcentre outside $\\Omega$ gives `None`.
+    `edges`: the domain's counter-clockwise edges `(n_edges, 2, 2)` (`halfplanes`)."""
+    p = points[tri]
+    ab, ac = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    d = 2.0 * _cross(ab, ac)
+    ab2, ac2 = (ab * ab).sum(1), (ac * ac).sum(1)
+    cc = (
+        p[:, 0]
+        + np.stack([ac[:, 1] * ab2 - ab[:, 1] * ac2, ab[:, 0] * ac2 - ac[:, 0] * ab2], 1)
+        / d[:, None]
+    )
+    a, b = edges[:, 0], edges[:, 1]
+    side = (b - a)[None, :, 0] * (cc[:, None, 1] - a[None, :, 1]) - (b - a)[None, :, 1] * (
+        cc[:, None, 0] - a[None, :, 0]
+    )
+    outside = (side < 0).any(1)
+    beyond = np.zeros(len(tri), bool)
+    for k in range(3):  # the edge opposite corner k, with the triangle on its left
+        j, h = p[:, (k + 1) % 3], p[:, (k + 2) % 3]
+        depth = _cross(h - j, cc - j)
+        beyond |= (nbr[:, k] < 0) & (depth < 0)
+    if np.any(outside & ~beyond):
+        return None
+    area, moment, second = cell_moments(points, tri, nbr)
+    centroid = moment / area[:, None]
+    return float(second.sum()), 2.0 * area[:, None] * (points - centroid), centroid
 
 
 def _edge_keys(tri: np.ndarray, n: int) -> np.ndarray:

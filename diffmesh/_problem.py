@@ -46,12 +46,15 @@ class Problem(eqx.Module):
     trace: bool = eqx.field(static=True, default=False)
     confine: Float[Array, "n_edges 2 2"] | None = None
 
-    def evaluate(self, mesh: Mesh, with_update: bool):
+    def evaluate(self, mesh: Mesh, with_update: bool, raw=None):
         """`(energy, projected gradient, fixed-point direction or None)` at the mesh's
         points: the energy's own `value_grad_update` (its fused kernel, when it has one)
         or, with `fast=False`, autodiff and `update`. The direction is the constrained
-        step to the energy's closed-form update."""
-        if self.fast:
+        step to the energy's closed-form update. `raw`: that `value_grad_update` result
+        already computed (on the host, `_solve._host_evaluation`)."""
+        if raw is not None:
+            e, g, u = raw
+        elif self.fast:
             e, g, u = self.energy.value_grad_update(
                 mesh, fixed_boundary=self.fix_boundary, with_update=with_update
             )

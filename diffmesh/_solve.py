@@ -33,6 +33,7 @@ import numpy as np
 from . import _checkpoint
 from ._boundary import collapse_floor, local_spacing, trace_targets
 from ._checkpoint import checkpoints
+from ._density import Uniform
 from ._domain import Polygon
 from ._dtype import rounding_floor
 from ._energy._base import AbstractEnergy, CVTEnergy, ODTEnergy
@@ -40,6 +41,7 @@ from ._fast import loop_metrics
 from ._flip import DEFAULT_RTOL, default_capacity
 from ._free import check_free_sites, free_site_mesh, has_ghosts, is_free_site_start
 from ._functions import SquaredNorm
+from ._host_lloyd import host_cvt_evaluation
 from ._mesh import (
     Mesh,
     VertexKind,
@@ -131,10 +133,11 @@ class Optimizer(eqx.Module):
     def energy(self) -> AbstractEnergy:
         return self.problem.energy
 
-    def init(self, mesh: Mesh) -> LoopState:
-        """The loop carry for a mesh (energy, method state, history buffers)."""
+    def init(self, mesh: Mesh, raw=None) -> LoopState:
+        """The loop carry for a mesh (energy, method state, history buffers); `raw`: the
+        energy's `value_grad_update` at the mesh when already known (`Problem.evaluate`)."""
         dtype = mesh.points.dtype
-        evaluation = self.problem.evaluate(mesh, with_update=self.method.needs_update)
+        evaluation = self.problem.evaluate(mesh, with_update=self.method.needs_update, raw=raw)
         e, g, _ = evaluation
         ang, n_inv, _ = loop_metrics(
             mesh.points,
@@ -286,8 +289,41 @@ class Optimizer(eqx.Module):
 
 
 @eqx.filter_jit
-def _jit_init(opt, mesh):
-    return opt.init(mesh)
+def _jit_init(opt, mesh, raw=None):
+    return opt.init(mesh, raw)
+
+
+def _host_evaluation(opt: Optimizer, mesh: Mesh):
+    """The start's evaluation for `Optimizer.init`, computed on the host when that is
+    exact (`host_cvt_evaluation`: the CVT fan with uniform $\\rho$ on a convex domain,
+    float64, one device), else `None` (`init` evaluates in its program).
+
+    Why: the evaluation was most of `init`'s compilation (measured at 1e4: 2.4-3.2 s of
+    compile with it, 0.7-0.8 s without), a second compiled copy of what the loop
+    compiles anyway; on the host it costs one NumPy pass."""
+    energy, problem = opt.energy, opt.problem
+    simple = (
+        isinstance(energy, CVTEnergy)
+        and energy.algorithm == "fan"
+        and energy.edges is not None
+        and isinstance(energy.rho, Uniform)
+        and problem.fast
+        and problem.confine is None
+        and mesh.points.dtype == jnp.float64
+        and sharded_devices(mesh) is None  # one device: the carry keeps its placement
+    )
+    if not simple:
+        return None
+    tri = host_array(mesh.triangles)
+    if is_padding(tri).any():
+        return None
+    p = host_array(mesh.points)
+    got = host_cvt_evaluation(p, tri, host_array(mesh.neighbors), host_array(energy.edges))
+    if got is None:
+        return None
+    e, g, c = got
+    v = float(energy.rho.value)
+    return jnp.asarray(v * e), jnp.asarray(v * g), jnp.asarray(c)
 
 
 @eqx.filter_jit
@@ -746,7 +782,7 @@ def drive(
         on_compile()
     t0 = time.perf_counter()
     if carry is None:
-        carry = jax.block_until_ready(_jit_init(opt, mesh))
+        carry = jax.block_until_ready(_jit_init(opt, mesh, _host_evaluation(opt, mesh)))
     else:
         # a resumed carry: chunks end at multiples of `chunk` again
         first = min((int(carry.k) // chunk + 1) * chunk, max_steps)

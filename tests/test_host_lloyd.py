@@ -166,3 +166,50 @@ def test_polish_keeps_the_tags_from_arrays_would_give():
             a, b = np.asarray(getattr(polished, field)), np.asarray(getattr(ref, field))
             assert a.dtype == b.dtype and np.array_equal(a, b), field
         assert dm.check_mesh(polished) == []
+
+
+def test_host_start_evaluation_is_the_fan_evaluation_or_declines():
+    # `optimize`'s start evaluation on the host (`_solve._host_evaluation`) must be the
+    # JAX fan's value, gradient and centroids where it is used, and must decline where
+    # `cell_moments`' cut is not the fan's clip
+    import jax
+    import jax.numpy as jnp
+
+    from diffmesh import _solve
+    from diffmesh._geometry import circumcenters
+    from diffmesh._host_lloyd import host_cvt_evaluation
+
+    sq = dm.unit_square()
+    well = refine(dm.initial_mesh(sq, 400, seed=6), sq, 1)  # Delaunay, well shaped
+    opt = _solve.make_optimizer(well, "cvt", "lbfgs", domain=sq, max_steps=2)
+    raw = _solve._host_evaluation(opt, well)
+    assert raw is not None
+    e, g, c = opt.energy.value_grad_update(well)
+    np.testing.assert_allclose(float(raw[0]), float(e), rtol=1e-13)
+    np.testing.assert_allclose(raw[1], g, atol=1e-13 * float(jnp.max(jnp.abs(g))))
+    np.testing.assert_allclose(raw[2], c, atol=1e-14)
+    # the whole carry: host evaluation or compiled one, the same start
+    a = _solve._jit_init(opt, well, raw)
+    b = _solve._jit_init(opt, well)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-15)
+    # a random start holding a triangle without a boundary edge whose circumcentre is
+    # outside the square (the fan clips it, the host cut would not): declined
+    rough = dm.initial_mesh(sq, 2000, seed=4)
+    pts, tri = np.asarray(rough.points), np.asarray(rough.triangles)
+    nbr = np.asarray(rough.neighbors)
+    cc = np.asarray(circumcenters(rough.points, rough.triangles))
+    outside = ((cc < 0) | (cc > 1)).any(1)
+    assert np.any(outside & (nbr >= 0).all(1))
+    edges = np.asarray(opt.energy.edges)
+    assert host_cvt_evaluation(pts, tri, nbr, edges) is None
+    assert _solve._host_evaluation(opt, rough) is None
+    # other energies, densities, domains and dtypes: the compiled init evaluates
+    for energy, kw, mesh in (
+        ("odt", {}, well),
+        ("cvt", dict(rho=dm.TanhFront()), well),
+        ("cvt", {}, dm.initial_mesh(dm.l_shape(), 300, seed=2)),
+    ):
+        dom = sq if mesh is well else dm.l_shape()
+        o = _solve.make_optimizer(mesh, energy, None, domain=dom, max_steps=2, **kw)
+        assert _solve._host_evaluation(o, mesh) is None
