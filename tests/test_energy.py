@@ -667,6 +667,19 @@ def test_degree_bound_is_checked_on_the_host_for_a_concrete_mesh():
     # traced connectivity: the check stays in the program (test_degree_overflow_is_...)
     traced = _primitives(jax.make_jaxpr(lambda m: energy.value(m))(mesh))
     assert {n for n in traced if "callback" in n}
+    # the check runs once per triangles array, not at every call
+    from diffmesh._energy import _base
+
+    calls = []
+    real = _base._max_vertex_degree
+    _base._max_vertex_degree = lambda *a: calls.append(1) or real(*a)
+    try:
+        other = dm.Mesh.from_arrays(pts, tris)
+        for _ in range(3):
+            energy.value(other)
+    finally:
+        _base._max_vertex_degree = real
+    assert len(calls) == 1
     # "auto" on a covered convex domain: the fan serves, whatever the degree
     decagon = dm.Polygon(ring)
     auto = dm.CVTEnergy(domain=decagon, max_degree=8)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import abc
 import copy
 import functools
+import weakref
 from typing import ClassVar
 
 import equinox as eqx
@@ -75,6 +76,28 @@ def _max_vertex_degree(triangles, n_points: int):
     """The largest number of (non-padding) triangles at one vertex."""
     v = jnp.where(is_padding(triangles)[:, None], n_points, triangles).reshape(-1)
     return jnp.max(jnp.zeros(n_points, jnp.int32).at[v].add(1, mode="drop"))
+
+
+_DEGREES: dict[int, tuple] = {}
+"""`_max_degree_of`'s results by the id of the triangles array, with a weak reference."""
+
+
+def _max_degree_of(triangles, n_points: int) -> int:
+    """`_max_vertex_degree` on the host, once per triangles array (arrays are immutable):
+    at 1e6 triangles the check and its transfer took 8-28 ms, against 240 ms for the
+    energy, on every eager call."""
+    key = id(triangles)
+    hit = _DEGREES.get(key)
+    if hit is not None and hit[0]() is triangles:
+        return hit[1]
+    with jax.ensure_compile_time_eval():  # concrete under a caller's trace too
+        top = int(_max_vertex_degree(triangles, n_points))
+    try:
+        ref = weakref.ref(triangles, lambda _, key=key: _DEGREES.pop(key, None))
+    except TypeError:  # not weakly referable: not cached
+        return top
+    _DEGREES[key] = (ref, top)
+    return top
 
 
 def _traced(mesh) -> bool:
@@ -438,8 +461,7 @@ class CVTEnergy(AbstractEnergy):
             return self
         if isinstance(mesh.triangles, jax.core.Tracer):
             return self
-        with jax.ensure_compile_time_eval():  # concrete under a caller's trace too
-            top = int(_max_vertex_degree(mesh.triangles, mesh.n_points))
+        top = _max_degree_of(mesh.triangles, mesh.n_points)
         if top > self.max_degree:
             if self.algorithm == "polygon":
                 raise ValueError(
