@@ -133,18 +133,16 @@ def cell_moments(
 
 def host_cvt_evaluation(
     points: np.ndarray, tri: np.ndarray, nbr: np.ndarray, edges: np.ndarray
-) -> tuple[float, np.ndarray, np.ndarray] | None:
+) -> tuple[float, np.ndarray, np.ndarray]:
     """The CVT energy for $\\rho = 1$ on a convex domain, its gradient
-    $2 m_i (p_i - c_i)$ and the centroids $c_i$, from `cell_moments`, when they are
-    exactly the fan algorithm's (`CVTEnergy`): `(energy, gradient (n, 2), centroid
-    (n, 2))`, or `None` when they may not be.
+    $2 m_i (p_i - c_i)$ and the centroids $c_i$: the fan algorithm of `CVTEnergy`
+    (`_voronoi.fan_moments`) on the host, `(energy, gradient (n, 2), centroid (n, 2))`.
 
-    The fan clips the pieces of a triangle whose circumcentre leaves $\\Omega$ to
-    $\\Omega$; `cell_moments` cuts them at the triangle's own boundary edge. The two agree
-    when that circumcentre lies beyond one of the triangle's boundary edges: the cut
-    pieces lie in the triangle, so in $\\Omega$, and a convex $\\Omega$ lies on the inner
-    side of each of its edges. Any other circumcentre outside $\\Omega$ gives `None`.
-    `edges`: the domain's counter-clockwise edges `(n_edges, 2, 2)` (`halfplanes`)."""
+    As there, a triangle whose circumcentre is in $\\Omega$ adds its pieces whole
+    (`cell_moments`, which then cuts nothing: a circumcentre beyond a boundary edge is
+    outside a convex $\\Omega$), and the pieces of the others are clipped to $\\Omega$
+    (`_clipped_pieces`). `edges`: the domain's counter-clockwise edges `(n_edges, 2, 2)`
+    (`halfplanes`)."""
     p = points[tri]
     ab, ac = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
     d = 2.0 * _cross(ab, ac)
@@ -154,21 +152,63 @@ def host_cvt_evaluation(
         + np.stack([ac[:, 1] * ab2 - ab[:, 1] * ac2, ab[:, 0] * ac2 - ac[:, 0] * ab2], 1)
         / d[:, None]
     )
-    a, b = edges[:, 0], edges[:, 1]
-    side = (b - a)[None, :, 0] * (cc[:, None, 1] - a[None, :, 1]) - (b - a)[None, :, 1] * (
-        cc[:, None, 0] - a[None, :, 0]
-    )
-    outside = (side < 0).any(1)
-    beyond = np.zeros(len(tri), bool)
-    for k in range(3):  # the edge opposite corner k, with the triangle on its left
-        j, h = p[:, (k + 1) % 3], p[:, (k + 2) % 3]
-        depth = _cross(h - j, cc - j)
-        beyond |= (nbr[:, k] < 0) & (depth < 0)
-    if np.any(outside & ~beyond):
-        return None
-    area, moment, second = cell_moments(points, tri, nbr)
+    outside = np.zeros(len(tri), bool)
+    for a, b in edges:
+        outside |= _cross(np.broadcast_to(b - a, cc.shape), cc - a) < 0
+    area, moment, second = cell_moments(points, tri[~outside], nbr[~outside])
+    if outside.any():
+        a2, m2, s2 = _clipped_pieces(points, tri[outside], cc[outside], edges)
+        area, moment, second = area + a2, moment + m2, second + s2
     centroid = moment / area[:, None]
     return float(second.sum()), 2.0 * area[:, None] * (points - centroid), centroid
+
+
+def _clipped_pieces(points, tri, cc, edges):
+    """Area, first moment and second moment about their vertex of the pieces of the
+    triangles `tri` (circumcentres `cc`) clipped to the convex domain, summed per vertex.
+
+    Each corner's piece is the two triangles $(p, m_{next}, c)$ and $(p, c, m_{prev})$, as
+    in `fan_moments`; each is a closed chain of segments, clipped to one half-plane after
+    another. A chain bounding a convex polygon (either orientation) leaves a half-plane
+    at most once and re-enters at most once: every segment is cut to the half-plane (one
+    wholly outside collapses to a point) and one segment closes the chain from the exit
+    to the entry. Its integrals are then sums over its segments of the triangles they
+    make with the vertex."""
+    n = points.shape[0]
+    P = points[tri]
+    us, ws, origin, owner = [], [], [], []
+    for k in range(3):
+        v = P[:, k]
+        nxt, prv = 0.5 * (v + P[:, (k + 1) % 3]), 0.5 * (v + P[:, (k + 2) % 3])
+        for a, b in ((nxt, cc), (cc, prv)):
+            us.append(np.stack([v, a, b], 1))
+            ws.append(np.stack([a, b, v], 1))
+            origin.append(v)
+            owner.append(tri[:, k])
+    U, W = np.concatenate(us), np.concatenate(ws)
+    for a, b in edges:
+        e = b - a
+        su = e[0] * (U[..., 1] - a[1]) - e[1] * (U[..., 0] - a[0])
+        sw = e[0] * (W[..., 1] - a[1]) - e[1] * (W[..., 0] - a[0])
+        uin, win = (su >= 0)[..., None], (sw >= 0)[..., None]
+        t = su / np.where(uin[..., 0] != win[..., 0], su - sw, 1.0)
+        H = U + t[..., None] * (W - U)
+        leave, enter = uin & ~win, ~uin & win
+        has = leave.any(1)
+        exit_ = np.where(has, (H * leave).sum(1), U[:, 0])
+        entry = np.where(has, (H * enter).sum(1), U[:, 0])
+        U, W = (
+            np.concatenate([np.where(uin, U, np.where(win, H, U)), exit_[:, None]], 1),
+            np.concatenate([np.where(win, W, np.where(uin, H, U)), entry[:, None]], 1),
+        )
+    o = np.concatenate(origin)[:, None]
+    u, w = U - o, W - o
+    s = 0.5 * (u[..., 0] * w[..., 1] - u[..., 1] * w[..., 0])
+    first = (s[..., None] * (o + (u + w) / 3.0)).sum(1)
+    sec = (s / 6.0 * ((u * u).sum(-1) + (w * w).sum(-1) + (u * w).sum(-1))).sum(1)
+    at = np.concatenate(owner)
+    moment = np.stack([np.bincount(at, first[:, c], n) for c in range(2)], 1)
+    return np.bincount(at, s.sum(1), n), moment, np.bincount(at, sec, n)
 
 
 def _edge_keys(tri: np.ndarray, n: int) -> np.ndarray:

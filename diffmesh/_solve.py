@@ -294,9 +294,9 @@ def _jit_init(opt, mesh, raw=None):
 
 
 def _host_evaluation(opt: Optimizer, mesh: Mesh):
-    """The start's evaluation for `Optimizer.init`, computed on the host when that is
-    exact (`host_cvt_evaluation`: the CVT fan with uniform $\\rho$ on a convex domain,
-    float64, one device), else `None` (`init` evaluates in its program).
+    """The start's evaluation for `Optimizer.init`, computed on the host
+    (`host_cvt_evaluation`: the CVT fan with uniform $\\rho$ on a convex domain, float64,
+    one device), else `None` (`init` evaluates in its program).
 
     Why: the evaluation was most of `init`'s compilation (measured at 1e4: 2.4-3.2 s of
     compile with it, 0.7-0.8 s without), a second compiled copy of what the loop
@@ -318,10 +318,7 @@ def _host_evaluation(opt: Optimizer, mesh: Mesh):
     if is_padding(tri).any():
         return None
     p = host_array(mesh.points)
-    got = host_cvt_evaluation(p, tri, host_array(mesh.neighbors), host_array(energy.edges))
-    if got is None:
-        return None
-    e, g, c = got
+    e, g, c = host_cvt_evaluation(p, tri, host_array(mesh.neighbors), host_array(energy.edges))
     v = float(energy.rho.value)
     return jnp.asarray(v * e), jnp.asarray(v * g), jnp.asarray(c)
 

@@ -168,43 +168,40 @@ def test_polish_keeps_the_tags_from_arrays_would_give():
         assert dm.check_mesh(polished) == []
 
 
-def test_host_start_evaluation_is_the_fan_evaluation_or_declines():
+def test_host_start_evaluation_is_the_fan_evaluation():
     # `optimize`'s start evaluation on the host (`_solve._host_evaluation`) must be the
-    # JAX fan's value, gradient and centroids where it is used, and must decline where
-    # `cell_moments`' cut is not the fan's clip
+    # JAX fan's value, gradient and centroids: on a refined mesh (no circumcentre leaves
+    # the square), on a random start where one leaves past a vertex of its triangle (no
+    # boundary edge: the general clip), and on a hexagon (the disk's 64-gon compiles for
+    # a minute)
     import jax
     import jax.numpy as jnp
 
     from diffmesh import _solve
     from diffmesh._geometry import circumcenters
-    from diffmesh._host_lloyd import host_cvt_evaluation
 
     sq = dm.unit_square()
-    well = refine(dm.initial_mesh(sq, 400, seed=6), sq, 1)  # Delaunay, well shaped
-    opt = _solve.make_optimizer(well, "cvt", "lbfgs", domain=sq, max_steps=2)
-    raw = _solve._host_evaluation(opt, well)
-    assert raw is not None
-    e, g, c = opt.energy.value_grad_update(well)
-    np.testing.assert_allclose(float(raw[0]), float(e), rtol=1e-13)
-    np.testing.assert_allclose(raw[1], g, atol=1e-13 * float(jnp.max(jnp.abs(g))))
-    np.testing.assert_allclose(raw[2], c, atol=1e-14)
+    well = refine(dm.initial_mesh(sq, 400, seed=6), sq, 1)
+    rough = dm.initial_mesh(sq, 2000, seed=4)
+    cc = np.asarray(circumcenters(rough.points, rough.triangles))
+    beyond_a_vertex = ((cc < 0) | (cc > 1)).any(1) & (np.asarray(rough.neighbors) >= 0).all(1)
+    assert beyond_a_vertex.any()
+    t = np.linspace(0, 2 * np.pi, 7)[:-1]
+    hexagon = dm.Polygon(np.stack([np.cos(t), np.sin(t)], 1))
+    hexa = dm.initial_mesh(hexagon, 600, seed=3)
+    for mesh, domain in ((well, sq), (rough, sq), (hexa, hexagon)):
+        opt = _solve.make_optimizer(mesh, "cvt", "lbfgs", domain=domain, max_steps=2)
+        raw = _solve._host_evaluation(opt, mesh)
+        e, g, c = opt.energy.value_grad_update(mesh)
+        np.testing.assert_allclose(float(raw[0]), float(e), rtol=1e-13)
+        np.testing.assert_allclose(raw[1], g, atol=1e-13 * float(jnp.max(jnp.abs(g))))
+        np.testing.assert_allclose(raw[2], c, atol=1e-14)
     # the whole carry: host evaluation or compiled one, the same start
-    a = _solve._jit_init(opt, well, raw)
-    b = _solve._jit_init(opt, well)
+    a = _solve._jit_init(opt, hexa, raw)
+    b = _solve._jit_init(opt, hexa)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-15)
-    # a random start holding a triangle without a boundary edge whose circumcentre is
-    # outside the square (the fan clips it, the host cut would not): declined
-    rough = dm.initial_mesh(sq, 2000, seed=4)
-    pts, tri = np.asarray(rough.points), np.asarray(rough.triangles)
-    nbr = np.asarray(rough.neighbors)
-    cc = np.asarray(circumcenters(rough.points, rough.triangles))
-    outside = ((cc < 0) | (cc > 1)).any(1)
-    assert np.any(outside & (nbr >= 0).all(1))
-    edges = np.asarray(opt.energy.edges)
-    assert host_cvt_evaluation(pts, tri, nbr, edges) is None
-    assert _solve._host_evaluation(opt, rough) is None
-    # other energies, densities, domains and dtypes: the compiled init evaluates
+    # other energies, densities and domains: the compiled init evaluates
     for energy, kw, mesh in (
         ("odt", {}, well),
         ("cvt", dict(rho=dm.TanhFront()), well),
