@@ -47,6 +47,22 @@ def _cross(u, v):
     return u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
 
 
+def _corners(points, tri):
+    """One contiguous `(T,)` array per corner and coordinate: NumPy's per-call cost, not
+    its arithmetic, is the price at the coarse level's 3,000 triangles."""
+    x = [np.ascontiguousarray(points[tri[:, k], 0]) for k in range(3)]
+    y = [np.ascontiguousarray(points[tri[:, k], 1]) for k in range(3)]
+    return x, y
+
+
+def _circumcentres(x, y):
+    """The circumcentres `(ccx, ccy)` of the triangles with corners `x`, `y` (`_corners`)."""
+    abx, aby, acx, acy = x[1] - x[0], y[1] - y[0], x[2] - x[0], y[2] - y[0]
+    ab2, ac2 = abx * abx + aby * aby, acx * acx + acy * acy
+    d = 2.0 * (abx * acy - aby * acx)
+    return x[0] + (acy * ab2 - aby * ac2) / d, y[0] + (abx * ac2 - acx * ab2) / d
+
+
 def cell_moments(
     points: np.ndarray, tri: np.ndarray, nbr: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -64,15 +80,8 @@ def cell_moments(
     every vertex of a Delaunay mesh whose circumcentres leave the domain only through
     their own boundary edges."""
     n = points.shape[0]
-    # one contiguous (T,) array per corner and coordinate: NumPy's per-call cost, not
-    # its arithmetic, is the price at the coarse level's 3,000 triangles
-    x = [np.ascontiguousarray(points[tri[:, k], 0]) for k in range(3)]
-    y = [np.ascontiguousarray(points[tri[:, k], 1]) for k in range(3)]
-    abx, aby, acx, acy = x[1] - x[0], y[1] - y[0], x[2] - x[0], y[2] - y[0]
-    ab2, ac2 = abx * abx + aby * aby, acx * acx + acy * acy
-    d = 2.0 * (abx * acy - aby * acx)
-    ccx = x[0] + (acy * ab2 - aby * ac2) / d
-    ccy = y[0] + (abx * ac2 - acx * ab2) / d
+    x, y = _corners(points, tri)
+    ccx, ccy = _circumcentres(x, y)
     mx = [0.5 * (x[k] + x[(k + 1) % 3]) for k in range(3)]  # edge (k, k+1)
     my = [0.5 * (y[k] + y[(k + 1) % 3]) for k in range(3)]
     # each corner's piece as the fan (v, A, B, C, D), its own arrays: uncut
@@ -143,15 +152,7 @@ def host_cvt_evaluation(
     outside a convex $\\Omega$), and the pieces of the others are clipped to $\\Omega$
     (`_clipped_pieces`). `edges`: the domain's counter-clockwise edges `(n_edges, 2, 2)`
     (`halfplanes`)."""
-    p = points[tri]
-    ab, ac = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
-    d = 2.0 * _cross(ab, ac)
-    ab2, ac2 = (ab * ab).sum(1), (ac * ac).sum(1)
-    cc = (
-        p[:, 0]
-        + np.stack([ac[:, 1] * ab2 - ab[:, 1] * ac2, ab[:, 0] * ac2 - ac[:, 0] * ab2], 1)
-        / d[:, None]
-    )
+    cc = np.stack(_circumcentres(*_corners(points, tri)), 1)
     outside = np.zeros(len(tri), bool)
     for a, b in edges:
         outside |= _cross(np.broadcast_to(b - a, cc.shape), cc - a) < 0
