@@ -122,9 +122,9 @@ def table(doc):
     lines += [
         "",
         "| variant | N | seed | N_T·Q_ODT | N·E_CVT | min / max angle | triangles < 20° | "
-        "iterations (+ warm start) | first at quality | wall s (the first seed of a size "
-        "includes compilation) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "iterations (+ warm start) | first at quality | vertices moved by improve_angles "
+        "(– : measured before it) | wall s (the first seed of a size includes compilation) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in doc["rows"]:
         warm = r.get("warm_start_steps", 0)
@@ -134,7 +134,7 @@ def table(doc):
             f"{r['NE_cvt']:.5f} | {r['min_angle_deg']:.1f}° / "
             f"{r.get('max_angle_deg', float('nan')):.1f}° | {r['below_20']} | "
             f"{r['iterations']}{f' (+ {warm})' if warm else ''} | "
-            f"{_first(first, warm)} | {r['wall_s']:.1f} |"
+            f"{_first(first, warm)} | {r.get('improved_vertices', '–')} | {r['wall_s']:.1f} |"
         )
     return "\n".join(lines)
 
@@ -188,7 +188,16 @@ def main():
                         NE_cvt=m.n_points * float(dm.CVTEnergy(domain=sq)(m.points, m)),
                         min_angle_deg=float(ang.min()),
                         max_angle_deg=float(np.asarray(dm.angles(m, degrees=True)).max()),
-                        warm_start_steps=sum(st["n_steps"] for st in (sol.stages or ())[:-1]),
+                        warm_start_steps=sum(
+                            st["n_steps"]
+                            for st in sol.stages or ()
+                            if st["stage"].endswith("warm start")
+                        ),
+                        improved_vertices=sum(
+                            st["moved"]
+                            for st in sol.stages or ()
+                            if st["stage"] == "improve_angles"
+                        ),
                         first_at_quality=first_at_quality(sol, m, energy),
                         below_20=int((ang < 20).sum()),
                         iterations=sol.n_steps,

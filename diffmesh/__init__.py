@@ -14,6 +14,7 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 from . import internal as internal, io as io
+from ._angles import improve_angles as improve_angles
 from ._boundary import (
     constrain_displacement as constrain_displacement,
     project_points as project_points,

@@ -10,20 +10,24 @@ Emelianenko's multilevel Lloyd, with nested uniform refinement as the prolongati
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import jax.numpy as jnp
 import numpy as np
 
+from ._angles import improve_angles
 from ._density import Uniform, as_density, check_density
 from ._domain import Polygon
+from ._functions import SquaredNorm
 from ._geometry import is_padding
-from ._host_lloyd import host_delaunay, host_lloyd
+from ._host_lloyd import host_delaunay, host_lloyd, retriangulated
 from ._initial import initial_mesh
 from ._mesh import Mesh, VertexKind
 from ._metrics import host_angles
+from ._options import SolverOptions
 from ._solution import Result, Solution
-from ._solve import default_method, optimize
+from ._solve import IMPROVE_ANGLES_SWEEPS, default_method, optimize
 
 
 __all__ = ["coarse_start", "generate_mesh", "split_uniform"]
@@ -244,7 +248,9 @@ def generate_mesh(
     - `stop`: optional callable asked before each level after the first; when it returns
       true the run ends with the last optimised level (fewer vertices than `n`; its
       `levels` records say how many levels ran).
-    - `options`: `SolverOptions` fields passed to every level's `optimize`. Unless
+    - `options`: `SolverOptions` fields passed to every level's `optimize`, but for
+      `improve_angles`, which runs once on the final mesh, after the polish (its
+      record goes into the last `levels` entry). Unless
       `fix_boundary` is given, boundary vertices stay where the start put them (evenly
       spaced at the hexagonal spacing, the 1-D CVT of the boundary trace for uniform
       $\\rho$) and where the splits put them (midpoints: half the spacing). With a
@@ -306,7 +312,11 @@ def generate_mesh(
         # for CVT the L-BFGS: Lloyd stops short of its energy and angles on the fine
         # levels (measured: see `method` above)
         method = default_method(energy)
-    kw = dict(rho=rho, domain=domain, **options)
+    # the angle step runs once, on the final mesh (after the polish), not per level
+    improve = options.pop("improve_angles", None)
+    if improve is not None:
+        SolverOptions(improve_angles=improve)  # the option's own check and message
+    kw = dict(rho=rho, domain=domain, improve_angles=0, **options)
     if energy == "odt":
         kw["u"] = u
     elif u is not None:
@@ -366,6 +376,23 @@ def generate_mesh(
         # a stage of the finest level, not a level of its own
         polish = dict(n_steps=polished.n_steps, wall_time_s=time.perf_counter() - t)
         records[-1] = dict(records[-1], polish=polish)
+    isotropic = energy == "cvt" or u is None or isinstance(u, SquaredNorm)
+    final = sol is not None and sol.mesh.n_points == mesh.n_points
+    final = final and not is_padding(np.asarray(sol.mesh.triangles)).any()
+    if improve != 0 and isotropic and final:
+        t = time.perf_counter()
+        slide = options.get("boundary") == "slide" or options.get("fix_boundary") is False
+        better, record = improve_angles(
+            sol.mesh,
+            domain,
+            target=options.get("angle_target", 35.0),
+            sweeps=IMPROVE_ANGLES_SWEEPS if improve is None else improve,
+            hold_sliding=not slide,
+        )
+        sol = dataclasses.replace(sol, mesh=better)
+        records[-1] = dict(
+            records[-1], improve_angles=dict(record, wall_time_s=time.perf_counter() - t)
+        )
     if sol is None or sol.mesh.n_points != mesh.n_points:
         # level_steps=0: return the refined, unoptimised mesh
         sol = Solution(mesh=mesh, result=0, n_steps=0, history={})
@@ -378,23 +405,6 @@ def generate_mesh(
         compile_time_s=compile_s,
         levels=tuple(records),
         quality=angle_report(sol.mesh, domain),
-    )
-
-
-def _retriangulated(mesh: Mesh, points, tri, nbr) -> Mesh:
-    """`mesh` with new interior points and a new triangulation of them (Triangle's
-    counter-clockwise triangles and neighbours) whose boundary edges, vertex tags and
-    segments are `mesh`'s: its boundary vertices held, so its boundary edges are the
-    constrained segments the triangulation kept."""
-    nbr = np.asarray(nbr)
-    return Mesh(
-        points=jnp.asarray(points, dtype=mesh.points.dtype),
-        triangles=jnp.asarray(tri, dtype=jnp.int32),
-        neighbors=jnp.asarray(nbr, dtype=jnp.int32),
-        constrained=jnp.asarray(nbr < 0),
-        vertex_kind=mesh.vertex_kind,
-        vertex_segment=mesh.vertex_segment,
-        segments=mesh.segments,
     )
 
 
@@ -414,7 +424,7 @@ def _host_level(mesh: Mesh, domain: Polygon, steps: int, delaunay: bool = False)
     if delaunay:
         # the same vertices, the boundary held: only the connectivity is new, and
         # re-tagging it (`Mesh.from_arrays`, 0.5 s at 1e5) would find the same tags
-        out = _retriangulated(mesh, p, tri, nbr)
+        out = retriangulated(mesh, p, tri, nbr)
     else:
         out = Mesh.from_arrays(p.astype(np.asarray(mesh.points).dtype), tri, domain=domain)
     k = len(history["energy"]) - 1

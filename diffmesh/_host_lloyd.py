@@ -19,14 +19,16 @@ tessellation"), boundary vertices held.
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 
 from ._domain import Polygon
 from ._initial import triangle_output
+from ._mesh import Mesh
 from ._metrics import host_angles
 
 
-__all__ = ["cell_moments", "host_cvt_evaluation", "host_delaunay", "host_lloyd"]
+__all__ = ["cell_moments", "host_cvt_evaluation", "host_delaunay", "host_lloyd", "retriangulated"]
 
 
 def host_delaunay(
@@ -41,6 +43,23 @@ def host_delaunay(
     if out["vertices"].shape[0] != points.shape[0]:
         raise ValueError("Triangle inserted points into the constrained triangulation.")
     return np.asarray(out["triangles"], np.int64), np.asarray(out["neighbors"], np.int64)
+
+
+def retriangulated(mesh: Mesh, points, tri, nbr) -> Mesh:
+    """`mesh` (a `Mesh`) with new points and a new triangulation of them (Triangle's
+    counter-clockwise triangles and neighbours, as `host_delaunay` returns them) whose
+    boundary edges, vertex tags and segments are `mesh`'s: its boundary vertices stay on
+    their segments, so its boundary edges are the constrained segments Triangle kept."""
+    nbr = np.asarray(nbr)
+    return Mesh(
+        points=jnp.asarray(points, dtype=mesh.points.dtype),
+        triangles=jnp.asarray(tri, dtype=jnp.int32),
+        neighbors=jnp.asarray(nbr, dtype=jnp.int32),
+        constrained=jnp.asarray(nbr < 0),
+        vertex_kind=mesh.vertex_kind,
+        vertex_segment=mesh.vertex_segment,
+        segments=mesh.segments,
+    )
 
 
 def _cross(u, v):

@@ -93,6 +93,19 @@ class SolverOptions:
       local line search. `False`: optimistix's minimisers as they are (global Armijo or
       Wolfe search, $H_0 = \\gamma I$), which from random starts leave 0-degree
       triangles. `"bfgs"` is always optimistix's (dense, for small meshes).
+    - `improve_angles`: sweeps of `improve_angles` after the method: the vertices of the
+      triangles with an angle below `angle_target` move to where the smallest angle of
+      their patch is largest, then the mesh is re-triangulated to Delaunay (host NumPy
+      and Triangle, nothing compiled; recorded in `Solution.stages`). `None` (the
+      default): 20 where it applies (the CVT energy, or ODT with $u = \\|x\\|^2$,
+      whose flips are Delaunay; a mesh with a `domain`, no free sites, no constrained
+      interior edges, unsharded, unpadded), 0 otherwise; 0: off, the mesh is the
+      method's (an energy minimiser to the tolerances). Why: ODT's minima put a
+      31-34 degree triangle at a domain corner on some starts (N = 1e4 and 1e5); moving
+      one vertex lifts it above 35 degrees for a change of N_T Q of about 5e-6
+      (benchmarks/README.md).
+    - `angle_target`: the angle (degrees) below which `improve_angles` moves a
+      triangle's vertices.
     """
 
     max_steps: int = 200
@@ -112,6 +125,8 @@ class SolverOptions:
     warm_start: int | None = None
     warm_start_method: str = "lbfgs"
     robust: bool = True
+    improve_angles: int | None = None
+    angle_target: float = 35.0
 
     def __post_init__(self):
         _positive_int("max_steps", self.max_steps)
@@ -159,6 +174,14 @@ class SolverOptions:
         _choice("warm_start_method", self.warm_start_method, WARM_START_METHODS)
         if not isinstance(self.robust, bool):
             raise OptionError("robust", f"`robust` must be True or False, got {self.robust!r}.")
+        if self.improve_angles is not None:
+            _positive_int("improve_angles", self.improve_angles, 0)
+        t = self.angle_target
+        if isinstance(t, bool) or not isinstance(t, int | float) or not 0 < t < 60:
+            raise OptionError(
+                "angle_target",
+                f"`angle_target` must be a number of degrees in (0, 60), got {t!r}.",
+            )
 
     @property
     def boundary_rule(self) -> str:

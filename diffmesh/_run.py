@@ -23,7 +23,14 @@ from ._initial import initial_mesh
 from ._metrics import mesh_quality
 from ._options import SolverOptions
 from ._solution import HISTORY_KEYS, Result, Solution
-from ._solve import default_method, drive, make_optimizer, warm_start, with_stages
+from ._solve import (
+    default_method,
+    drive,
+    make_optimizer,
+    warm_start,
+    with_improved_angles,
+    with_stages,
+)
 from .io import write_bytes_atomic, write_mesh, write_text_atomic
 
 
@@ -36,6 +43,8 @@ METRIC_KEYS = (
     "result",
     "initial_energy",
     "final_energy",
+    "method_energy",
+    "improved_vertices",
     "grad_norm",
     "n_flips_total",
     "min_angle_deg",
@@ -126,7 +135,10 @@ def optimize(
     opt = make_optimizer(mesh, energy, method, rho=rho, u=u, domain=domain, options=options)
     saving.update(origin=origin, stages=stages)
     sol, interrupted = _drive_with_progress(opt, mesh, chunk, progress, stop, saving)
-    return with_stages(sol, stages, opt.method_name), interrupted
+    sol = with_stages(sol, stages, opt.method_name)
+    if not interrupted:
+        sol = with_improved_angles(sol, opt, options, domain)
+    return sol, interrupted
 
 
 def _drive_with_progress(opt, mesh, chunk, progress, stop, saving):
@@ -251,6 +263,7 @@ def run_experiment(
             )
     h = sol.history
     quality = mesh_quality(sol.mesh)
+    improved = next((dict(st) for st in sol.stages or () if st["stage"] == "improve_angles"), None)
     metrics = {
         "energy": s.energy,
         "method": s.method or default_method(s.energy),
@@ -259,7 +272,11 @@ def run_experiment(
         "iterations": int(sol.n_steps),
         "result": INTERRUPTED if interrupted else sol.result_name,
         "initial_energy": float(h["energy"][0]),
-        "final_energy": float(h["energy"][-1]),
+        # the written mesh's energy: after `improve_angles` when it ran (then
+        # `method_energy`, the history's last entry, is the method's)
+        "final_energy": float(improved["energy_after"] if improved else h["energy"][-1]),
+        "method_energy": float(h["energy"][-1]),
+        "improved_vertices": int(improved["moved"]) if improved else 0,
         "grad_norm": float(h["grad_norm"][-1]),
         "n_flips_total": int(np.sum(h["flips"])),
         **quality,
@@ -270,6 +287,8 @@ def run_experiment(
         "seed": int(cfg.mesh.seed),
         "max_steps": int(s.max_steps),
     }
+    if improved:
+        metrics["improve_angles"] = improved
     if sol.levels is not None:
         # the history (and so the iterations, flips and inversion counts) is the finest
         # level's; every level's count and steps are in `levels`

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checkpoint
+from ._angles import improve_angles
 from ._boundary import collapse_floor, local_spacing, trace_targets
 from ._checkpoint import checkpoints
 from ._density import Uniform
@@ -599,7 +600,110 @@ def optimize(
         origin=origin,
         stages=stages,
     )[0]
-    return with_stages(sol, stages, opt.method_name)
+    return with_improved_angles(with_stages(sol, stages, opt.method_name), opt, options, domain)
+
+
+IMPROVE_ANGLES_SWEEPS = 20
+"""`SolverOptions.improve_angles`'s default where it applies. At N = 1e4 and 1e5 one or
+two sweeps met the target after the warm-started ODT methods; a poorly converged
+mesh (2,000 vertices, no warm start) took 13."""
+
+
+def _improve_angles_sweeps(opt: Optimizer, options: SolverOptions, domain, mesh: Mesh) -> int:
+    """`options.improve_angles` resolved: the sweeps to run after the method (0: none).
+    `OptionError` naming `improve_angles` when sweeps are asked for a case it does not
+    serve."""
+    energy = opt.energy
+    delaunay = isinstance(energy, CVTEnergy) or (
+        isinstance(energy, ODTEnergy) and isinstance(energy.u, SquaredNorm)
+    )
+    delaunay = delaunay and options.flip != "never"
+    kind = np.asarray(mesh.vertex_kind)
+    tri = getattr(mesh.triangles, "is_fully_addressable", True) and np.asarray(mesh.triangles)
+    why = None
+    if not delaunay:
+        why = "it re-triangulates to Delaunay: the CVT energy or ODT with u = |x|^2, with flips"
+    elif not isinstance(domain, Polygon):
+        why = "it needs the `domain` (a Polygon) to re-triangulate"
+    elif tri is False or sharded_devices(mesh) is not None or is_padding(tri).any():
+        why = "it needs an unsharded mesh without padding"
+    elif (kind == VertexKind.GHOST).any():
+        why = "it does not serve free sites (ghost vertices)"
+    elif int(np.asarray(mesh.constrained).sum()) != int((np.asarray(mesh.neighbors) < 0).sum()):
+        why = "it keeps only the boundary segments, and this mesh has constrained interior edges"
+    if options.improve_angles is None:
+        return 0 if why else IMPROVE_ANGLES_SWEEPS
+    if options.improve_angles and why:
+        raise OptionError("improve_angles", f"`improve_angles` does not apply here: {why}.")
+    return options.improve_angles
+
+
+def _host_energy(opt: Optimizer, mesh: Mesh) -> float | None:
+    """The energy of `mesh` computed on the host where that needs no compilation (ODT
+    with $u = \\|x\\|^2$ and uniform $\\rho$: `odt_energy_closed_form`'s sum; the CVT
+    cases of `_host_evaluation`), else `None`."""
+    energy = opt.energy
+    if isinstance(energy, ODTEnergy):
+        if not (isinstance(energy.u, SquaredNorm) and isinstance(energy.rho, Uniform)):
+            return None
+        p = host_array(mesh.points).astype(np.float64)[host_array(mesh.triangles)]
+        e = np.roll(p, -1, axis=1) - p
+        area = 0.5 * (e[:, 0, 0] * e[:, 1, 1] - e[:, 0, 1] * e[:, 1, 0])
+        value = float(np.asarray(energy.rho.value))
+        return value * float(np.sum(area * np.sum(e * e, axis=(1, 2)))) / 12.0
+    raw = _host_evaluation(opt, mesh)
+    return None if raw is None else float(raw[0])
+
+
+def _energy_of(opt: Optimizer, mesh: Mesh) -> float:
+    """The energy of `mesh`: on the host where that compiles nothing (`_host_energy`),
+    else by the energy's compiled value."""
+    e = _host_energy(opt, mesh)
+    return float(opt.energy.value(mesh)) if e is None else e
+
+
+def with_improved_angles(sol: Solution, opt: Optimizer, options, domain) -> Solution:
+    """`sol` after `improve_angles` (`SolverOptions.improve_angles` sweeps, towards
+    `angle_target`) with its record last in `Solution.stages`; `sol` itself when no
+    sweep runs (none is asked, or no triangle is below the target). The history stays
+    the method's; the record holds the energy before and after."""
+    if not isinstance(options, SolverOptions):
+        return sol
+    sweeps = _improve_angles_sweeps(opt, options, domain, sol.mesh)
+    if sweeps == 0:
+        return sol
+    t = time.perf_counter()
+    # only `boundary="slide"` lets the energy place the boundary vertices; "trace" holds
+    # them at the trace targets (which `optimized_points(boundary="trace")` relies on)
+    held = options.boundary_rule != "slide"
+    mesh, record = improve_angles(
+        sol.mesh, domain, target=options.angle_target, sweeps=sweeps, hold_sliding=held
+    )
+    dt = time.perf_counter() - t
+    if record["sweeps"] == 0:
+        return sol  # no triangle below the target: nothing ran
+    stages = sol.stages or (
+        dict(
+            stage=opt.method_name,
+            n_steps=sol.n_steps,
+            result=sol.result_name,
+            wall_time_s=sol.wall_time_s,
+        ),
+    )
+    before = float(np.asarray(sol.history["energy"])[int(sol.n_steps)])
+    record = dict(
+        stage="improve_angles",
+        **record,
+        energy_before=before,
+        energy_after=_energy_of(opt, mesh),
+        wall_time_s=dt,
+    )
+    return dataclasses.replace(
+        sol,
+        mesh=mesh,
+        wall_time_s=None if sol.wall_time_s is None else sol.wall_time_s + dt,
+        stages=stages + (record,),
+    )
 
 
 def with_stages(sol: Solution, stages, method_name: str) -> Solution:

@@ -89,7 +89,15 @@ def test_run_writes_every_file_and_metrics_agree_with_the_mesh(tmp_path, capsys)
     with open(out / "history.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == metrics["iterations"] + 1
-    assert float(rows[-1]["energy"]) == pytest.approx(metrics["final_energy"], rel=1e-12)
+    # the history is the method's; `improve_angles` (when it moved vertices) comes after
+    assert float(rows[-1]["energy"]) == pytest.approx(metrics["method_energy"], rel=1e-12)
+    step = metrics.get("improve_angles")
+    assert metrics["improved_vertices"] == (step["moved"] if step else 0)
+    if step:
+        assert step["min_angle_after"] == pytest.approx(metrics["min_angle_deg"], rel=1e-9)
+        assert step["energy_before"] == pytest.approx(metrics["method_energy"], rel=1e-12)
+    else:
+        assert metrics["final_energy"] == metrics["method_energy"]
     assert sum(float(r["flips"]) for r in rows) == metrics["n_flips_total"]
     for name in ("initial.png", "mesh.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

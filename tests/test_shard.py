@@ -151,7 +151,8 @@ def test_cvt_energy_on_a_padded_sharded_mesh_equals_single_device():
 def test_cvt_lloyd_on_a_padded_mesh_equals_the_unpadded_run():
     mesh, _ = dm.flip_to_delaunay(dm.initial_mesh(dm.unit_square(), 200, kind="random", seed=2))
     padded = dm.pad_mesh(mesh, mesh.n_triangles + 3)
-    opts = dict(domain=dm.unit_square(), max_steps=5, rtol=1e-15)
+    # `improve_angles` runs on unpadded meshes only: the loops are compared
+    opts = dict(domain=dm.unit_square(), max_steps=5, rtol=1e-15, improve_angles=0)
     s0 = dm.optimize(mesh, "cvt", "cvt-lloyd", **opts)
     s1 = dm.optimize(padded, "cvt", "cvt-lloyd", **opts)
     assert s0.n_steps == s1.n_steps == 5
