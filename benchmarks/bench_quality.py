@@ -41,6 +41,7 @@ VARIANTS = {
         "odt-fixed-point",
         dict(max_steps=300, warm_start=0, fix_boundary=True, improve_angles=0),
     ),
+    "odt-fixed-point, no warm start, 200 steps": ("odt", "odt-fixed-point", dict(warm_start=0)),
     "odt-fixed-point, default (100 + 200 steps)": ("odt", "odt-fixed-point", dict()),
     "lbfgs (odt), old (optimistix, no warm start), 200 steps": (
         "odt",
@@ -64,6 +65,12 @@ VARIANTS = {
     "lbfgs (cvt), default, 300 steps": ("cvt", "lbfgs", dict(max_steps=300)),
     "nonlinear-cg (cvt), default, 300 steps": ("cvt", "nonlinear-cg", dict(max_steps=300)),
 }
+SMALL = [
+    "odt-fixed-point, no warm start, 200 steps",
+    "odt-fixed-point, default (100 + 200 steps)",
+]
+"""At N < 5000 (the CLI's default job has 2000): the automatic warm start is the host
+Lloyd there (`SolverOptions.warm_start`)."""
 DEFAULTS_1E5 = [
     "odt-fixed-point, default (100 + 200 steps)",
     "lbfgs (odt), default (100 + 200 steps)",
@@ -172,6 +179,10 @@ def main():
             names = args.variants
             if n >= 100_000 and args.variants == list(VARIANTS):
                 names = DEFAULTS_1E5
+            elif n < 5000 and args.variants == list(VARIANTS):
+                names = SMALL
+            elif args.variants == list(VARIANTS):
+                names = [v for v in VARIANTS if v != SMALL[0]]
             for name in names:
                 energy, method, kw = VARIANTS[name]
                 t = time.perf_counter()
@@ -197,6 +208,25 @@ def main():
                             st["moved"]
                             for st in sol.stages or ()
                             if st["stage"] == "improve_angles"
+                        ),
+                        # the run's own energy (N_T Q or N E) and min angle before
+                        # improve_angles (None: it did not run)
+                        before_improve=next(
+                            (
+                                (m.n_triangles if energy == "odt" else m.n_points)
+                                * st["energy_before"]
+                                for st in sol.stages or ()
+                                if st["stage"] == "improve_angles"
+                            ),
+                            None,
+                        ),
+                        min_angle_before_improve=next(
+                            (
+                                st["min_angle_before"]
+                                for st in sol.stages or ()
+                                if st["stage"] == "improve_angles"
+                            ),
+                            None,
                         ),
                         first_at_quality=first_at_quality(sol, m, energy),
                         below_20=int((ang < 20).sum()),

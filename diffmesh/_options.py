@@ -16,7 +16,7 @@ SOLVER_METHODS = ("lbfgs", "bfgs", "nonlinear-cg", "gradient-descent")
 METHODS = FIXED_POINT_METHODS + SOLVER_METHODS
 FLIP_SCHEDULES = ("every", "interval", "violation", "never")
 MEMORY = ("keep", "reset")
-WARM_START_METHODS = ("cvt-lloyd", "lbfgs")
+WARM_START_METHODS = ("cvt-lloyd", "lbfgs", "host-lloyd")
 BOUNDARY_RULES = ("trace", "slide", "fixed")
 
 
@@ -78,15 +78,22 @@ class SolverOptions:
     - `warm_start`: for the ODT energy, this many CVT iterations first (by
       `warm_start_method`), with the same density and boundary rule, then the method for
       `max_steps` (0: none). `None` (the default): for the isotropic ODT energy
-      ($u = \\|x\\|^2$) on meshes of at least 5000 vertices, `min(100, max_steps // 2)`
-      iterations (so the default 200 steps run 300 in all), otherwise none (a CVT loop
-      compiles in 10-17 s, longer than a small ODT run). From random starts the ODT fixed point stalls in poor local
-      minima: N_T Q 0.620-0.622 after 300 iterations at N = 1e4 and 1e5 (two seeds
-      each); after 100 iterations of CVT L-BFGS it reaches 0.586 in 50 more
-      (benchmarks/results/quality.json). CVT and isotropic ODT share the optimal
-      (equilateral) structure; an anisotropic $u$ does not, so it gets no warm start by
-      default.
-    - `warm_start_method`: `"lbfgs"` (robust CVT L-BFGS, the default) or `"cvt-lloyd"`.
+      ($u = \\|x\\|^2$), `min(100, max_steps // 2)` iterations (so the default 200
+      steps run 300 in all): by `warm_start_method` on meshes of at least 5000 vertices;
+      below, where a compiled CVT loop (10-17 s of compilation) would outweigh a small
+      ODT run, by `"host-lloyd"` when it applies (uniform $\\rho$, a `domain`), else
+      none. From random starts the ODT fixed point stalls in poor local minima: N_T Q
+      0.620-0.622 after 300 iterations at N = 1e4 and 1e5 (two seeds each); after 100
+      iterations of CVT L-BFGS it reaches 0.586 in 50 more
+      (benchmarks/results/quality.json); at N = 2000 (seeds 0-3), 100 host Lloyd
+      iterations (0.5-1 s) before the 200 of the fixed point give 0.591-0.593 against
+      0.621-0.625. CVT and isotropic ODT share the optimal (equilateral) structure; an
+      anisotropic $u$ does not, so it gets no warm start by default.
+    - `warm_start_method`: `"lbfgs"` (robust CVT L-BFGS, the default), `"cvt-lloyd"`,
+      or `"host-lloyd"`: Lloyd's iteration in NumPy with Triangle's re-triangulation
+      (`host_lloyd`; nothing compiled; the boundary held whatever `boundary` says;
+      uniform $\\rho$ and a `domain` only; a few milliseconds an iteration at 2,000
+      vertices, slower than the compiled loop from about 1e4).
     - `robust`: `"lbfgs"`, `"nonlinear-cg"` and `"gradient-descent"` run as
       `Safeguarded` methods (`_safeguarded.py`): preconditioned by the energy's diagonal
       (the first step is the fixed point's), with the fixed points' validity-keeping

@@ -263,7 +263,15 @@ def run_experiment(
             )
     h = sol.history
     quality = mesh_quality(sol.mesh)
-    improved = next((dict(st) for st in sol.stages or () if st["stage"] == "improve_angles"), None)
+    # its time is in `wall_time_s`; the record is what it did (the same after a resume)
+    improved = next(
+        (
+            {k: v for k, v in st.items() if k != "wall_time_s"}
+            for st in sol.stages or ()
+            if st["stage"] == "improve_angles"
+        ),
+        None,
+    )
     metrics = {
         "energy": s.energy,
         "method": s.method or default_method(s.energy),

@@ -42,7 +42,7 @@ from ._fast import loop_metrics
 from ._flip import DEFAULT_RTOL, default_capacity
 from ._free import check_free_sites, free_site_mesh, has_ghosts, is_free_site_start
 from ._functions import SquaredNorm
-from ._host_lloyd import host_cvt_evaluation
+from ._host_lloyd import host_cvt_evaluation, host_lloyd, retriangulated
 from ._mesh import (
     Mesh,
     VertexKind,
@@ -729,7 +729,9 @@ def warm_start(mesh, energy, rho, u, domain, options: SolverOptions, reorder=Non
     None)`. With `resume` (a checkpoint file) the warm start is not run again: its mesh
     and record are the checkpoint's (`ValueError` naming `resume` when the checkpoint's
     run started from another mesh or had another warm start)."""
-    options = _resolve_warm_start(options, energy, u, mesh.n_points)
+    options = _resolve_warm_start(
+        options, energy, u, mesh.n_points, host=_host_lloyd_unfit(mesh, energy, rho, domain) is None
+    )
     if options.warm_start == 0:
         return mesh, options, None
     mesh, record = _lloyd_warm_start(mesh, energy, rho, domain, options, reorder, resume)
@@ -737,16 +739,38 @@ def warm_start(mesh, energy, rho, u, domain, options: SolverOptions, reorder=Non
 
 
 WARM_START_MIN_POINTS = 5000
-"""The automatic ODT warm start needs at least this many vertices: it compiles a CVT loop
-(10-17 s on the 2-core machine), more than a whole ODT run of a few thousand vertices
-takes (the CLI's default job has 2000), and the poor ODT minima it escapes were measured
-at N = 1e4 and 1e5. Smaller meshes get it with `warm_start=k`."""
+"""The automatic ODT warm start compiles a CVT loop from this many vertices on (10-17 s
+of compilation on the 2-core machine, more than a whole ODT run of a few thousand
+vertices takes); below, it is the host Lloyd (`"host-lloyd"`, nothing compiled) where
+that applies. The poor ODT minima it escapes were measured at N = 1e4 and 1e5, and at
+2000 (the CLI's default job)."""
 
 
-def _resolve_warm_start(options: SolverOptions, energy, u, n_points: int) -> SolverOptions:
+def _host_lloyd_unfit(mesh: Mesh, energy, rho, domain) -> str | None:
+    """Why the `"host-lloyd"` warm start cannot serve this run, or `None` when it can:
+    it needs a uniform density, the `domain`, and an unsharded, unpadded mesh without
+    free sites."""
+    if not isinstance(energy, str):
+        rho = getattr(energy, "rho", rho)
+    if not (rho is None or isinstance(rho, Uniform)):
+        return "it has no density (uniform rho only)"
+    if not isinstance(domain, Polygon):
+        return "it needs the `domain` (a Polygon) to re-triangulate"
+    tri = getattr(mesh.triangles, "is_fully_addressable", True) and np.asarray(mesh.triangles)
+    if tri is False or sharded_devices(mesh) is not None or is_padding(tri).any():
+        return "it needs an unsharded mesh without padding"
+    if (np.asarray(mesh.vertex_kind) == VertexKind.GHOST).any():
+        return "it does not serve free sites (ghost vertices)"
+    return None
+
+
+def _resolve_warm_start(
+    options: SolverOptions, energy, u, n_points: int, host: bool = False
+) -> SolverOptions:
     """`options` with `warm_start` an integer: `None` is `min(100, max_steps // 2)` for
-    the isotropic ODT energy on meshes of at least `WARM_START_MIN_POINTS` vertices
-    (before the method's `max_steps`), and 0 otherwise."""
+    the isotropic ODT energy (before the method's `max_steps`), by `warm_start_method`
+    on meshes of at least `WARM_START_MIN_POINTS` vertices and by `"host-lloyd"` on
+    smaller ones when `host` (it applies), else 0."""
     if options.warm_start is not None:
         return options
     if isinstance(energy, str):
@@ -754,24 +778,34 @@ def _resolve_warm_start(options: SolverOptions, energy, u, n_points: int) -> Sol
     else:
         isotropic = isinstance(energy, ODTEnergy) and isinstance(energy.u, SquaredNorm)
     # flip="never" keeps the ODT mesh's connectivity; CVT needs the Delaunay one
-    auto = isotropic and options.flip != "never" and n_points >= WARM_START_MIN_POINTS
+    auto = isotropic and options.flip != "never"
     warm = min(100, options.max_steps // 2) if auto else 0
-    return dataclasses.replace(options, warm_start=warm)
+    if n_points >= WARM_START_MIN_POINTS:
+        return dataclasses.replace(options, warm_start=warm)
+    if host and warm:
+        return dataclasses.replace(options, warm_start=warm, warm_start_method="host-lloyd")
+    return dataclasses.replace(options, warm_start=0)
 
 
 def _lloyd_warm_start(mesh, energy, rho, domain, options, reorder, resume=None):
     """`options.warm_start` Lloyd iterations for an ODT run, with its density and
-    boundary rule: `(mesh, stage record)`; read from the checkpoint `resume` when given."""
+    boundary rule (`"host-lloyd"`: boundary held): `(mesh, stage record)`; read from
+    the checkpoint `resume` when given."""
     own = _own_fixed_point(energy)
     if own != "odt-fixed-point":
         raise OptionError("warm_start", "`warm_start` applies to the ODT energy only.")
-    if not isinstance(energy, str):
-        rho = energy.rho
-    lloyd = dataclasses.replace(options, max_steps=options.warm_start, warm_start=0)
-    cvt = _energy_by_name("cvt", rho, None, domain, lloyd)
     how = options.warm_start_method
     if resume is not None:
         return _resumed_warm_start(resume, mesh, options, f"{how} (cvt) warm start")
+    if how == "host-lloyd":
+        return _host_lloyd_warm_start(mesh, energy, rho, domain, options.warm_start)
+    if not isinstance(energy, str):
+        rho = energy.rho
+    # the warm start's mesh goes on to the method: no angle step in between
+    lloyd = dataclasses.replace(
+        options, max_steps=options.warm_start, warm_start=0, improve_angles=0
+    )
+    cvt = _energy_by_name("cvt", rho, None, domain, lloyd)
     sol = optimize(mesh, cvt, how, domain=domain, reorder=reorder, options=lloyd)
     record = dict(
         stage=f"{how} (cvt) warm start",
@@ -781,6 +815,35 @@ def _lloyd_warm_start(mesh, energy, rho, domain, options, reorder, resume=None):
         compile_time_s=sol.compile_time_s,
     )
     return sol.mesh, record
+
+
+def _host_lloyd_warm_start(mesh: Mesh, energy, rho, domain, steps: int):
+    """`steps` iterations of `host_lloyd` (boundary held), as `_lloyd_warm_start`'s
+    `(mesh, stage record)`; `OptionError` naming `warm_start_method` where it does not
+    apply (`_host_lloyd_unfit`)."""
+    why = _host_lloyd_unfit(mesh, energy, rho, domain)
+    if why is not None:
+        raise OptionError(
+            "warm_start_method", f"`warm_start_method='host-lloyd'` does not apply here: {why}."
+        )
+    # the checks `make_optimizer` makes of the mesh against the domain, before any work
+    # (re-tagging raises when the mesh does not match it)
+    Mesh.from_arrays(np.asarray(mesh.points), np.asarray(mesh.triangles), domain=domain)
+    t = time.perf_counter()
+    held = np.asarray(mesh.vertex_kind) != VertexKind.INTERIOR
+    p, tri, nbr, converged, history = host_lloyd(
+        domain, np.asarray(mesh.points), held, mesh.boundary_edges(), steps=steps
+    )
+    out = retriangulated(mesh, p.astype(np.asarray(mesh.points).dtype), tri, nbr)
+    result = Result.SUCCESSFUL if converged else Result.MAX_STEPS_REACHED
+    record = dict(
+        stage="host-lloyd (cvt) warm start",
+        n_steps=len(history["energy"]) - 1,
+        result=result.name.lower(),
+        wall_time_s=time.perf_counter() - t,
+        compile_time_s=0.0,
+    )
+    return out, record
 
 
 def _resumed_warm_start(path, mesh, options, stage: str):

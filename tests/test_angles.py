@@ -67,7 +67,7 @@ def test_the_moved_vertices_share_no_triangle():
 def test_improve_angles_on_optimised_meshes(seed):
     sq = dm.unit_square()
     start = dm.initial_mesh(sq, 500, kind="random", seed=seed)
-    sol = dm.optimize(start, "odt", domain=sq, max_steps=30, improve_angles=0)
+    sol = dm.optimize(start, "odt", domain=sq, max_steps=30, improve_angles=0, warm_start=0)
     assert sol.stages is None
     mesh = sol.mesh
     out, rec = improve_angles(mesh, sq, target=35.0, sweeps=20)
@@ -101,8 +101,8 @@ def test_improve_angles_on_optimised_meshes(seed):
 def test_optimize_runs_it_by_default_and_records_it():
     sq = dm.unit_square()
     start = dm.initial_mesh(sq, 500, kind="random", seed=21)
-    plain = dm.optimize(start, "odt", domain=sq, max_steps=30, improve_angles=0)
-    sol = dm.optimize(start, "odt", domain=sq, max_steps=30)
+    plain = dm.optimize(start, "odt", domain=sq, max_steps=30, improve_angles=0, warm_start=0)
+    sol = dm.optimize(start, "odt", domain=sq, max_steps=30, warm_start=0)
     assert [s["stage"] for s in sol.stages] == ["odt-fixed-point", "improve_angles"]
     rec = sol.stages[-1]
     assert rec["min_angle_before"] == pytest.approx(mesh_angles(plain.mesh).min())

@@ -46,3 +46,35 @@ def test_warm_start_is_for_odt_only():
         dm.optimize(mesh, "cvt", warm_start=5, domain=dm.unit_square())
     with pytest.raises(ValueError, match="`warm_start` must be an integer >= 0"):
         dm.optimize(mesh, "odt", warm_start=-1)
+
+
+def test_small_odt_meshes_get_the_host_lloyd_warm_start():
+    """Below `WARM_START_MIN_POINTS` the default warm start is Lloyd on the host: nothing
+    compiled, the boundary held, and the ODT energy ends lower than without it (oracle:
+    the same start and method budget, `warm_start=0`)."""
+    sq = dm.unit_square()
+    start = dm.initial_mesh(sq, 700, kind="random", seed=31)
+    opts = dict(domain=sq, max_steps=60, improve_angles=0)
+    plain = dm.optimize(start, "odt", warm_start=0, **opts)
+    warm = dm.optimize(start, "odt", **opts)
+    assert [s["stage"] for s in warm.stages] == ["host-lloyd (cvt) warm start", "odt-fixed-point"]
+    first = warm.stages[0]
+    assert first["compile_time_s"] == 0.0
+    assert first["n_steps"] == 30 or first["result"] == "successful"
+    assert EQUILATERAL_ODT < _ntq(warm.mesh) < _ntq(plain.mesh) - 0.005
+    # the warm start holds the boundary (the method's trace targets then place it)
+    from diffmesh._solve import _host_lloyd_warm_start
+
+    lloyd, record = _host_lloyd_warm_start(start, "odt", None, sq, 30)
+    b = np.asarray(start.vertex_kind) != dm.VertexKind.INTERIOR
+    assert np.array_equal(np.asarray(lloyd.points)[b], np.asarray(start.points)[b])
+    assert record["n_steps"] == first["n_steps"]
+    cvt = dm.CVTEnergy(domain=sq)
+    assert float(cvt(lloyd.points, lloyd)) < float(cvt(start.points, start))
+    assert (exact_orientations(np.asarray(warm.mesh.points), warm.mesh.triangles) > 0).all()
+    # where it does not apply it is refused by name, and the default falls back to none
+    bump = dm.GaussianBumps([[0.5, 0.5]], [0.2], [3.0])
+    with pytest.raises(ValueError, match="warm_start_method"):
+        dm.optimize(start, "odt", rho=bump, warm_start=5, warm_start_method="host-lloyd", **opts)
+    dense = dm.optimize(start, "odt", rho=bump, max_steps=3, domain=sq, improve_angles=0)
+    assert dense.stages is None

@@ -212,11 +212,17 @@ def test_boundary_options_resolve_and_refuse_contradictions():
 def test_default_warm_start_only_for_isotropic_odt():
     from diffmesh._solve import _resolve_warm_start
 
-    def warm(energy, u=None, n=5000, **kw):
-        return _resolve_warm_start(dm.SolverOptions(**kw), energy, u, n).warm_start
+    def warm(energy, u=None, n=5000, host=False, **kw):
+        return _resolve_warm_start(dm.SolverOptions(**kw), energy, u, n, host).warm_start
 
     assert warm("odt") == 100 and warm("odt", max_steps=20) == 10
     assert warm("odt", n=4999) == 0  # small meshes: the CVT compilation outweighs the run
+    # ... unless the host Lloyd serves them (nothing compiled)
+    small = _resolve_warm_start(dm.SolverOptions(), "odt", None, 4999, True)
+    assert (small.warm_start, small.warm_start_method) == (100, "host-lloyd")
+    big = _resolve_warm_start(dm.SolverOptions(), "odt", None, 5000, True)
+    assert (big.warm_start, big.warm_start_method) == (100, "lbfgs")
+    assert warm("cvt", n=10, host=True) == 0
     assert warm(dm.ODTEnergy(rho=dm.GaussianBumps([[0.5, 0.5]], [0.2], [3.0]))) == 100
     assert warm("cvt") == 0 and warm(dm.CVTEnergy()) == 0
     assert warm("odt", u=dm.QuadraticForm([[4.0, 0.0], [0.0, 1.0]])) == 0

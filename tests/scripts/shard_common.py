@@ -70,8 +70,11 @@ def odt_work(m, mv):
 
 def odt_solve(m):
     """Five ODT fixed-point steps by `dm.optimize` (its host loop, reordering, checks).
-    Without `improve_angles`, which runs on unsharded meshes only: the loop is compared."""
-    sol = dm.optimize(m, "odt", max_steps=5, domain=dm.unit_square(), rtol=1e-14, improve_angles=0)
+    Without the host warm start and `improve_angles`, which serve unsharded meshes only:
+    the loop is compared."""
+    sol = dm.optimize(
+        m, "odt", max_steps=5, domain=dm.unit_square(), rtol=1e-14, improve_angles=0, warm_start=0
+    )
     return dict(
         solve_points=sol.mesh.points,
         solve_triangles=sol.mesh.triangles,
