@@ -389,10 +389,11 @@ def generate_mesh(
             sweeps=IMPROVE_ANGLES_SWEEPS if improve is None else improve,
             hold_sliding=not slide,
         )
-        sol = dataclasses.replace(sol, mesh=better)
-        records[-1] = dict(
-            records[-1], improve_angles=dict(record, wall_time_s=time.perf_counter() - t)
-        )
+        if record["sweeps"]:  # some triangle was below the target (as `optimize` records)
+            sol = dataclasses.replace(sol, mesh=better)
+            records[-1] = dict(
+                records[-1], improve_angles=dict(record, wall_time_s=time.perf_counter() - t)
+            )
     if sol is None or sol.mesh.n_points != mesh.n_points:
         # level_steps=0: return the refined, unoptimised mesh
         sol = Solution(mesh=mesh, result=0, n_steps=0, history={})
