@@ -25,7 +25,7 @@ import numpy as np
 from ._domain import Polygon
 from ._initial import triangle_output
 from ._mesh import Mesh
-from ._metrics import host_angles
+from ._metrics import host_min_angle
 
 
 __all__ = ["cell_moments", "host_cvt_evaluation", "host_delaunay", "host_lloyd", "retriangulated"]
@@ -298,7 +298,7 @@ def host_lloyd(
                 np.abs(g).max(initial=0.0),
                 move,
                 flips,
-                float(host_angles(p, tri).min()),
+                host_min_angle(p, tri),
             )
         )
         return c

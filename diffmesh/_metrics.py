@@ -261,3 +261,18 @@ def host_angles(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
         cross = u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]
         ang.append(np.arctan2(np.abs(cross), (u * w).sum(1)))
     return np.degrees(np.stack(ang, 1))
+
+
+def host_min_angle(points: np.ndarray, tri: np.ndarray) -> float:
+    """The smallest angle of the triangles `tri` in degrees, on the host: the angle
+    opposite each triangle's shortest edge $a$, $\\theta = \\arctan2(4|A|, b^2 + c^2 -
+    a^2)$ ($\\tan\\theta = \\sin\\theta / \\cos\\theta$ with $\\sin\\theta = 2|A|/(bc)$,
+    $\\cos\\theta = (b^2 + c^2 - a^2)/(2bc)$): one `arctan2` per triangle where
+    `host_angles` takes three (the per-iteration record of `host_lloyd`)."""
+    p = np.asarray(points, dtype=np.float64)[tri]
+    e = np.roll(p, -1, axis=1) - p  # edge k from corner k to corner k + 1
+    sq = (e * e).sum(axis=2)
+    area2 = np.abs(e[:, 0, 0] * e[:, 1, 1] - e[:, 0, 1] * e[:, 1, 0])  # 2|A|
+    a2 = sq.min(axis=1)
+    theta = np.arctan2(2.0 * area2, sq.sum(axis=1) - 2.0 * a2)
+    return float(np.degrees(theta.min())) if theta.size else float("nan")

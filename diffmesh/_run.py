@@ -116,6 +116,7 @@ def optimize(
     checkpoint_every: int | None = None,
     checkpoint_dir=None,
     resume=False,
+    on_compile: Callable[[], None] | None = None,
 ) -> tuple[Solution, bool]:
     """`diffmesh.optimize` with the CLI's progress events and a `stop()` asked between
     chunks (`_solve.drive`: the same loop, compiled programs, reordering and timings),
@@ -134,14 +135,14 @@ def optimize(
     mesh, options, stages = warm_start(mesh, energy, rho, u, domain, options, resume=resumed)
     opt = make_optimizer(mesh, energy, method, rho=rho, u=u, domain=domain, options=options)
     saving.update(origin=origin, stages=stages)
-    sol, interrupted = _drive_with_progress(opt, mesh, chunk, progress, stop, saving)
+    sol, interrupted = _drive_with_progress(opt, mesh, chunk, progress, stop, saving, on_compile)
     sol = with_stages(sol, stages, opt.method_name)
     if not interrupted:
         sol = with_improved_angles(sol, opt, options, domain)
     return sol, interrupted
 
 
-def _drive_with_progress(opt, mesh, chunk, progress, stop, saving):
+def _drive_with_progress(opt, mesh, chunk, progress, stop, saving, on_compile=None):
     max_steps = opt.max_steps
 
     def tell(phase, carry):
@@ -153,14 +154,20 @@ def _drive_with_progress(opt, mesh, chunk, progress, stop, saving):
         progress(ProgressEvent(phase, int(carry.k), max_steps, float(carry.energy), float(angle)))
 
     if progress is None:
-        return drive(opt, mesh, chunk=chunk, stop=stop, **saving)
+        return drive(opt, mesh, chunk=chunk, stop=stop, on_compile=on_compile, **saving)
+
+    def compiling():
+        if on_compile is not None:
+            on_compile()
+        progress(ProgressEvent("compiling", 0, max_steps))
+
     sol, interrupted = drive(
         opt,
         mesh,
         chunk=chunk,
         stop=stop,
         **saving,
-        on_compile=lambda: progress(ProgressEvent("compiling", 0, max_steps)),
+        on_compile=compiling,
         on_chunk=lambda c: None if bool(c.done) else tell("running", c),
     )
     h = sol.history
@@ -243,10 +250,18 @@ def run_experiment(
     write_mesh(out / "initial.vtu", mesh)
     s = cfg.solver
     # the initial figure is drawn on a worker thread while the loop compiles (XLA holds
-    # no GIL while it compiles); it is written at the end, and only if the run finished
+    # no GIL while it compiles), started then, not before the warm start (a host Lloyd
+    # holds the GIL: measured 0.5 s slower at 2,000 vertices); it is written at the end,
+    # and only if the run finished
     with ThreadPoolExecutor(max_workers=1) as pool:
-        initial_png = pool.submit(_initial_png, mesh) if cfg.output.figures else None
+        figure = []
+
+        def draw():
+            if cfg.output.figures and not figure:
+                figure.append(pool.submit(_initial_png, mesh))
+
         if cfg.mesh.kind == "multilevel":
+            draw()  # the levels compile at once (the coarse one on the host is short)
             sol, interrupted = _generate(cfg, kwargs, stop)
         else:
             sol, interrupted = optimize(
@@ -260,7 +275,11 @@ def run_experiment(
                 checkpoint_every=every,
                 checkpoint_dir=out if every is not None else None,
                 resume=out / CHECKPOINT_NAME if resume else False,
+                on_compile=draw,
             )
+        initial_png = figure[0].result() if figure else None
+    if initial_png is None and cfg.output.figures and not interrupted:
+        initial_png = _initial_png(mesh)  # no compilation started it
     h = sol.history
     quality = mesh_quality(sol.mesh)
     # its time is in `wall_time_s`; the record is what it did (the same after a resume)
@@ -309,7 +328,7 @@ def run_experiment(
 
         label = f"{s.energy.upper()} {metrics['method']}"
         title = f"{label} after {sol.n_steps} iterations: min angle {quality['min_angle_deg']:.1f}°"
-        write_bytes_atomic(out / "initial.png", initial_png.result())
+        write_bytes_atomic(out / "initial.png", initial_png)
         write_bytes_atomic(out / "mesh.png", mesh_png(sol.mesh.points, sol.mesh.triangles, title))
     # last: a folder with metrics.json is a run that ended (finished or interrupted)
     write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")

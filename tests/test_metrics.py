@@ -38,6 +38,22 @@ def test_host_angles_equal_the_compiled_angles():
         np.testing.assert_allclose(got, np.asarray(dm.angles(m, degrees=True)), atol=1e-9)
 
 
+def test_host_min_angle_is_the_smallest_compiled_angle():
+    # one arctan2 per triangle (the angle opposite the shortest edge), against the
+    # compiled `min_angle` on the same cases, and clockwise triangles count the same
+    from diffmesh._metrics import host_min_angle
+
+    flat = one([[0, 0], [1, 0], [0.5, 1e-9]])
+    for m in (EQUI, RIGHT, OBTUSE, flat, dm.initial_mesh(dm.unit_square(), 300, seed=6)):
+        p, tri = np.asarray(m.points), np.asarray(m.triangles)
+        want = float(dm.min_angle(m, degrees=True))
+        assert host_min_angle(p, tri) == pytest.approx(want, rel=1e-12, abs=1e-12)
+        assert host_min_angle(p, tri[:, ::-1]) == pytest.approx(want, rel=1e-12, abs=1e-12)
+    assert host_min_angle(np.asarray(RIGHT.points), np.asarray(RIGHT.triangles)) == pytest.approx(
+        np.degrees(np.arctan(0.5))
+    )
+
+
 def test_the_threaded_figure_is_plot_meshs_figure(tmp_path):
     # `mesh_png` (no pyplot, drawn on a worker thread by `diffmesh run`) must draw what
     # the public `plot_mesh` saves: the same pixels
