@@ -12,6 +12,7 @@ import time
 
 from . import (
     anisotropic,
+    boundary_count,
     convergence,
     delaunay_optimality,
     density_u,
@@ -36,6 +37,7 @@ EXPERIMENTS = {
         quality,
         gradient_recovery,
         learn_density,
+        boundary_count,
     )
 }
 

@@ -84,6 +84,24 @@ def test_learn_density_smoke_and_figure(results):
     assert matplotlib.image.imread(out / "learn_density.png").ndim == 3
 
 
+@pytest.mark.slow  # two CVT L-BFGS compilations (the starts differ in triangle count)
+def test_boundary_count_compares_the_two_starts(results):
+    r = experiments.run_experiment("boundary_count", smoke=True)
+    rows = r["rows"]
+    assert [row["start"] for row in rows] == ["issue", "hexagonal"]
+    issue, hexagonal = rows
+    # the issue's start is denser on the boundary than the hexagonal spacing
+    assert issue["boundary_spacing"] < hexagonal["hexagonal_spacing"]
+    assert (
+        abs(hexagonal["boundary_spacing"] - hexagonal["hexagonal_spacing"])
+        < 0.05 * (hexagonal["hexagonal_spacing"])
+    )
+    for row in rows:
+        # above the hexagonal bound 5 / (18 sqrt 3), below a random start's (about 0.29)
+        assert 5 / (18 * 3**0.5) < row["NE_cvt"] < 0.2
+        assert row["min_angle_deg"] > 0
+
+
 def test_unknown_experiment():
     with pytest.raises(ValueError, match="unknown experiment"):
         experiments.run_experiment("nope")
