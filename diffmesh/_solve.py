@@ -568,9 +568,11 @@ def optimize(
     - `options` (a `SolverOptions`), or its fields as keywords: `max_steps`, `flip`,
       `flip_every`, `boundary`, `fix_boundary`, `memory`, `safety`, `rtol`, `gtol`,
       `xtol`, `quad_degree`, `max_degree`, `capacity`, `fast`, `warm_start`,
-      `warm_start_method`, `robust` (see `SolverOptions`). The defaults are the robust
-      ones: safeguarded solver methods, the boundary trace, and for isotropic ODT a CVT
-      warm start (recorded in `Solution.stages`).
+      `warm_start_method`, `robust`, `improve_angles`, `angle_target` (see
+      `SolverOptions`). The defaults are the robust ones: safeguarded solver methods, the
+      boundary trace, for isotropic ODT a CVT warm start (host Lloyd below 5000
+      vertices), and `improve_angles` after the method where the flips are Delaunay
+      (each recorded in `Solution.stages` when it ran).
 
     **Returns:** a `Solution`.
     """
