@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 import time
 
-import jax.numpy as jnp
 import numpy as np
 
 from ._angles import improve_angles
@@ -26,6 +25,7 @@ from ._initial import initial_mesh
 from ._mesh import Mesh, VertexKind
 from ._metrics import host_angles
 from ._options import SolverOptions
+from ._rebalance import vertex_weight
 from ._solution import Result, Solution
 from ._solve import IMPROVE_ANGLES_SWEEPS, default_method, optimize
 
@@ -134,28 +134,13 @@ def coarse_start(domain, n: int, *, seed: int = 0, coarse: int = 1500, rho=None)
     return _coarse_start(domain, int(n), _levels(int(n), coarse), seed, rho)[0]
 
 
-def _cvt_weight(rho):
-    """$\\rho^{1/2}$ on the host: the vertex density of a CVT for $\\rho$ in 2-D
-    (``000_6d9cd82716772d5f.txt`` "Centroidal Voronoi tessellation"; Gersho's
-    conjecture, $\\rho^{d/(d+2)}$), the coarse start's interior distribution. Lloyd
-    moves vertices locally, so a uniform start reaches the graded optimum slowly:
-    measured at n = 1e4 with $\\rho = 1 + 15x$ (seed 1), the vertices left of x = 0.5
-    over those right of it came out 0.928 from a uniform start, 0.622 from this one,
-    against 0.606 for $\\rho^{1/2}$. The start's boundary points are graded too
-    (`initial_mesh(weight=...)`): with the interior alone graded, the sides kept the
-    mean spacing and the sparse side's boundary triangles ended at 27.5 degrees (37.8
-    with both)."""
-    density = as_density(rho)
-    return lambda x: np.sqrt(np.maximum(np.asarray(density(jnp.asarray(x))), 0.0))
-
-
 def _coarse_start(domain, n, levels, seed, rho=None):
     """The level-0 start whose `levels` splits give about `n` vertices (a few secant
     steps on its size; the count after splitting is exact, so only the start's boundary
     spacing makes it inexact); interior points distributed as $\\rho^{1/2}$ when a
-    density is given (`_cvt_weight`)."""
+    density is given (`vertex_weight`)."""
     uniform = rho is None or isinstance(as_density(rho), Uniform)
-    weight = None if uniform else _cvt_weight(rho)
+    weight = None if uniform else vertex_weight(rho)
     n0 = max(8, round(n / 4**levels))
     best = None
     for _ in range(4):

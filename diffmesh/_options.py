@@ -113,6 +113,28 @@ class SolverOptions:
       (benchmarks/README.md).
     - `angle_target`: the angle (degrees) below which `improve_angles` moves a
       triangle's vertices.
+    - `relaxation`: the first trial length $\\omega \\in [1, 2)$ of the searches of the
+      fixed-point and robust methods: $p + \\omega (T(p) - p)$ for a fixed-point map
+      $T$, $p + \\omega d$ for a direction; a trial that raises the energy falls back to
+      the plain step and then halves (`FeasibleBacktracking`). `None` (the default): 1.8
+      for Lloyd and CVT `nonlinear-cg`, whose steps are Lloyd's (`LLOYD_RELAXATION`: at
+      N = 1e4 300 steps reach the energy that the plain map reaches in about 600), 1
+      for the rest (measured: no gain for the ODT fixed point, whose relaxed steps were
+      rejected, nor for L-BFGS). `relaxation=1` is the unrelaxed Lloyd of earlier
+      releases; `optimistix`'s own minimisers (`robust=False`, `bfgs`) ignore it.
+    - `rebalance_boundary`: before the warm start and the method, give each boundary
+      segment the number of vertices the hexagonal spacing of the mesh's vertex count
+      puts there (vertex density $\\propto \\rho^{1/2}$), moving surplus boundary
+      vertices into the interior and the nearest interior vertices onto a segment short
+      of them, then re-triangulating (`rebalance_boundary`; host NumPy and Triangle; the
+      vertex count is kept, the triangle count follows the boundary's; recorded in
+      `Solution.stages` when a segment changed). `None` (the default): where it applies
+      (as `improve_angles`, and a boundary that moves: `"trace"` or `"slide"`), for a
+      segment off its count by more than 2 % and more than one vertex; `False`: off;
+      `True`: asked for (an error where it does not apply). Why: no method moves a
+      vertex between the boundary and the interior, and a start with 7 % too many on each
+      side (issue 12's benchmark start at N = 1e4) held CVT L-BFGS at N E 0.1650-0.1651
+      against 0.1646-0.1647 with the hexagonal count (experiments/boundary_count.py).
     """
 
     max_steps: int = 200
@@ -134,6 +156,8 @@ class SolverOptions:
     robust: bool = True
     improve_angles: int | None = None
     angle_target: float = 35.0
+    rebalance_boundary: bool | None = None
+    relaxation: float | None = None
 
     def __post_init__(self):
         _positive_int("max_steps", self.max_steps)
@@ -183,6 +207,20 @@ class SolverOptions:
             raise OptionError("robust", f"`robust` must be True or False, got {self.robust!r}.")
         if self.improve_angles is not None:
             _positive_int("improve_angles", self.improve_angles, 0)
+        if self.relaxation is not None and (
+            not isinstance(self.relaxation, int | float)
+            or isinstance(self.relaxation, bool)
+            or not 1 <= self.relaxation < 2
+        ):
+            raise OptionError(
+                "relaxation", f"`relaxation` must be in [1, 2) or None, got {self.relaxation!r}."
+            )
+        if not (self.rebalance_boundary is None or isinstance(self.rebalance_boundary, bool)):
+            raise OptionError(
+                "rebalance_boundary",
+                "`rebalance_boundary` must be True, False or None, got "
+                f"{self.rebalance_boundary!r}.",
+            )
         t = self.angle_target
         if isinstance(t, bool) or not isinstance(t, int | float) or not 0 < t < 60:
             raise OptionError(

@@ -85,6 +85,11 @@ class FeasibleBacktracking(eqx.Module):
     backtracked (halving, at most 40 times) until the energy of the flipped mesh does not
     increase.
 
+    `relaxation` $\\omega \\ge 1$ is the first trial's length (over-relaxation of a
+    fixed-point map, $p \\leftarrow p + \\omega (T(p) - p)$); when that raises the
+    energy the next trial is the plain step, 1, and the halvings follow, so a rejected
+    over-relaxed step costs one evaluation and falls back to the unrelaxed method.
+
     The acceptance test is on the energy after the flips, the same function of the
     points (the energy at the $DT_u$ connectivity) that the solver methods minimise;
     flipping to $DT_u$ only lowers it (``002_37b963742fc69a97.txt`` §2), so a step that
@@ -94,6 +99,7 @@ class FeasibleBacktracking(eqx.Module):
     safety: float
     min_alpha: float = 1e-6
     max_halvings: int = eqx.field(static=True, default=40)
+    relaxation: float = 1.0
 
     def rejected(self, mesh, energy, gradient, direction) -> StepResult:
         """The result of no step: the input mesh, energy and carried vectors."""
@@ -107,7 +113,8 @@ class FeasibleBacktracking(eqx.Module):
         # One vertex heading into a degenerate triangle must not stall all the others:
         # vertices of triangles that would block a step of 1/2 are slowed, or wait.
         d, amax = hold_blocking(p, tri, d, self.safety, 0.5, floor=collapse_floor(mesh))
-        alpha = jnp.minimum(1.0, self.safety * amax)
+        cap = self.safety * amax
+        alpha = jnp.minimum(self.relaxation, cap)
         # rounding: equal energies are not an increase (1e-14 in float64; 32 ulps in
         # float32, whose sums of 1e5 terms round at that level)
         slack = max(1e-14, rounding_floor(e0.dtype, 32.0)) * jnp.abs(e0)
@@ -130,7 +137,8 @@ class FeasibleBacktracking(eqx.Module):
             a, it, _ = c
             # the first pass tries alpha itself, then halves: one `attempt` in the
             # program, not two
-            a = jnp.where(it == 0, a, 0.5 * a)
+            # after an over-relaxed trial, the plain step; then halvings
+            a = jnp.where(it == 0, a, jnp.where(a > 1.0, jnp.minimum(1.0, cap), 0.5 * a))
             return a, it + 1, attempt(a)
 
         never = (mesh, jnp.int32(0), jnp.asarray(jnp.inf, e0.dtype), keep.gradient, keep.direction)

@@ -34,7 +34,7 @@ from . import _checkpoint
 from ._angles import improve_angles
 from ._boundary import collapse_floor, local_spacing, trace_targets
 from ._checkpoint import checkpoints
-from ._density import Uniform
+from ._density import Uniform, as_density
 from ._domain import Polygon
 from ._dtype import rounding_floor
 from ._energy._base import AbstractEnergy, CVTEnergy, ODTEnergy
@@ -62,6 +62,7 @@ from ._options import (
     SolverOptions,
 )
 from ._problem import Problem
+from ._rebalance import rebalance_boundary, vertex_weight
 from ._safeguarded import RULES as SAFEGUARDED_RULES, Safeguarded
 from ._search import FeasibleBacktracking, hold_blocking
 from ._shard import shard_mesh, sharded_devices
@@ -393,6 +394,19 @@ def _free_site_start(mesh: Mesh, energy, domain) -> Mesh:
     return free_site_mesh(np.asarray(mesh.points), domain, dtype=mesh.points.dtype)
 
 
+LLOYD_RELAXATION = 1.8
+"""`SolverOptions.relaxation`'s default for Lloyd ($\\omega$; 1 for the ODT fixed point).
+Over-relaxing a fixed-point map speeds its slow, smooth modes by up to $\\omega$ and
+turns its fast ones into oscillations of factor $\\omega - 1$, so the gain stops short of
+2; each over-relaxed step is accepted only if the energy does not rise. Measured at
+N = 1e4 (issue 12's start, after `rebalance_boundary`), N E after 300 / 600 steps:
+seed 0: 0.16562 / 0.16525 at 1, 0.16532 / 0.16505 at 1.5, 0.16521 / 0.16494 at 1.8;
+seed 1: 0.16547 / 0.16513, 0.16521 / 0.16497, 0.16511 / 0.16486. Also CVT
+`nonlinear-cg` (robust), whose steps are Lloyd's: 300 steps, seeds 0 / 1: 0.16562 /
+0.16547 at 1, 0.16521 / 0.16511 at 1.8. Not L-BFGS, whose unit step is its model's:
+0.16468 / 0.16465 at 1, 0.16471 / 0.16470 at 1.8."""
+
+
 def make_optimizer(
     mesh: Mesh,
     energy="odt",
@@ -473,11 +487,20 @@ def make_optimizer(
         ),
         fast=options.fast,
     )
+    relax = options.relaxation
+    if relax is None:
+        # nonlinear CG on CVT takes Lloyd's steps (`Safeguarded`), and gains as Lloyd does
+        lloyd = energy.fixed_point_method == "cvt-lloyd" and method in (
+            "cvt-lloyd",
+            "fixed-point",
+            "nonlinear-cg",
+        )
+        relax = LLOYD_RELAXATION if lloyd else 1.0
     if method in FIXED_POINT_METHODS:
-        algorithm = FixedPoint(FeasibleBacktracking(safety=options.safety))
+        algorithm = FixedPoint(FeasibleBacktracking(safety=options.safety, relaxation=relax))
     elif options.robust and method in SAFEGUARDED_RULES:
         algorithm = Safeguarded(
-            FeasibleBacktracking(safety=options.safety),
+            FeasibleBacktracking(safety=options.safety, relaxation=relax),
             rule=method,
             reset_on_flip=options.memory == "reset",
         )
@@ -611,33 +634,81 @@ two sweeps met the target after the warm-started ODT methods; a poorly converged
 mesh (2,000 vertices, no warm start) took 13."""
 
 
+def _delaunay_energy(energy, u=None) -> bool:
+    """Whether the energy's flips are Delaunay: CVT, or ODT with $u = \\|x\\|^2$ (by
+    name, `u` its convex function)."""
+    if isinstance(energy, str):
+        return energy == "cvt" or (energy == "odt" and (u is None or isinstance(u, SquaredNorm)))
+    return isinstance(energy, CVTEnergy) or (
+        isinstance(energy, ODTEnergy) and isinstance(energy.u, SquaredNorm)
+    )
+
+
+def _retriangulation_unfit(delaunay: bool, options: SolverOptions, domain, mesh) -> str | None:
+    """Why the host stages that re-triangulate to constrained Delaunay (`improve_angles`,
+    `rebalance_boundary`) cannot serve this run, or `None` when they can."""
+    kind = np.asarray(mesh.vertex_kind)
+    tri = getattr(mesh.triangles, "is_fully_addressable", True) and np.asarray(mesh.triangles)
+    if not (delaunay and options.flip != "never"):
+        return "it re-triangulates to Delaunay: the CVT energy or ODT with u = |x|^2, with flips"
+    if not isinstance(domain, Polygon):
+        return "it needs the `domain` (a Polygon) to re-triangulate"
+    if tri is False or sharded_devices(mesh) is not None or is_padding(tri).any():
+        return "it needs an unsharded mesh without padding"
+    if (kind == VertexKind.GHOST).any():
+        return "it does not serve free sites (ghost vertices)"
+    if int(np.asarray(mesh.constrained).sum()) != int((np.asarray(mesh.neighbors) < 0).sum()):
+        return "it keeps only the boundary segments, and this mesh has constrained interior edges"
+    return None
+
+
 def _improve_angles_sweeps(opt: Optimizer, options: SolverOptions, domain, mesh: Mesh) -> int:
     """`options.improve_angles` resolved: the sweeps to run after the method (0: none).
     `OptionError` naming `improve_angles` when sweeps are asked for a case it does not
     serve."""
-    energy = opt.energy
-    delaunay = isinstance(energy, CVTEnergy) or (
-        isinstance(energy, ODTEnergy) and isinstance(energy.u, SquaredNorm)
-    )
-    delaunay = delaunay and options.flip != "never"
-    kind = np.asarray(mesh.vertex_kind)
-    tri = getattr(mesh.triangles, "is_fully_addressable", True) and np.asarray(mesh.triangles)
-    why = None
-    if not delaunay:
-        why = "it re-triangulates to Delaunay: the CVT energy or ODT with u = |x|^2, with flips"
-    elif not isinstance(domain, Polygon):
-        why = "it needs the `domain` (a Polygon) to re-triangulate"
-    elif tri is False or sharded_devices(mesh) is not None or is_padding(tri).any():
-        why = "it needs an unsharded mesh without padding"
-    elif (kind == VertexKind.GHOST).any():
-        why = "it does not serve free sites (ghost vertices)"
-    elif int(np.asarray(mesh.constrained).sum()) != int((np.asarray(mesh.neighbors) < 0).sum()):
-        why = "it keeps only the boundary segments, and this mesh has constrained interior edges"
+    why = _retriangulation_unfit(_delaunay_energy(opt.energy), options, domain, mesh)
     if options.improve_angles is None:
         return 0 if why else IMPROVE_ANGLES_SWEEPS
     if options.improve_angles and why:
         raise OptionError("improve_angles", f"`improve_angles` does not apply here: {why}.")
     return options.improve_angles
+
+
+def _rebalanced(mesh: Mesh, energy, rho, u, domain, options: SolverOptions):
+    """`options.rebalance_boundary` applied before the warm start: `(mesh, stage record
+    or None)`; `OptionError` naming `rebalance_boundary` when it is asked for where it
+    does not apply."""
+    if options.rebalance_boundary is False:
+        return mesh, None
+    why = _retriangulation_unfit(_delaunay_energy(energy, u), options, domain, mesh)
+    if why is None and options.boundary_rule == "fixed":
+        why = "the boundary is fixed (`boundary='fixed'`)"
+    if why is not None:
+        if options.rebalance_boundary:
+            raise OptionError(
+                "rebalance_boundary", f"`rebalance_boundary` does not apply here: {why}."
+            )
+        return mesh, None
+    # the checks `make_optimizer` makes of the mesh against the domain, before any work
+    # (re-tagging raises when the mesh does not match it)
+    Mesh.from_arrays(np.asarray(mesh.points), np.asarray(mesh.triangles), domain=domain)
+    if not isinstance(energy, str):
+        rho = getattr(energy, "rho", rho)
+    density = as_density(rho)
+    weight = None if isinstance(density, Uniform) else vertex_weight(density)
+    t = time.perf_counter()
+    out, record = rebalance_boundary(mesh, domain, weight)
+    if out is mesh:
+        return mesh, None
+    record = dict(
+        stage="rebalance_boundary",
+        n_steps=0,
+        result="successful",
+        **record,
+        wall_time_s=time.perf_counter() - t,
+        compile_time_s=0.0,
+    )
+    return out, record
 
 
 def _host_energy(opt: Optimizer, mesh: Mesh) -> float | None:
@@ -709,8 +780,9 @@ def with_improved_angles(sol: Solution, opt: Optimizer, options, domain) -> Solu
 
 
 def with_stages(sol: Solution, stages, method_name: str) -> Solution:
-    """`sol` with the warm start's record in front (`Solution.stages`) and its times
-    added; `sol` itself when there was none."""
+    """`sol` with the records of the stages before the method in front
+    (`Solution.stages`: `rebalance_boundary`, the warm start) and their times added;
+    `sol` itself when there were none."""
     if stages is None:
         return sol
     main = dict(stage=method_name, n_steps=sol.n_steps, result=sol.result_name)
@@ -719,25 +791,32 @@ def with_stages(sol: Solution, stages, method_name: str) -> Solution:
         result=sol.result,
         n_steps=sol.n_steps,
         history=sol.history,
-        wall_time_s=sol.wall_time_s + stages[0]["wall_time_s"],
-        compile_time_s=sol.compile_time_s + stages[0]["compile_time_s"],
+        wall_time_s=sol.wall_time_s + sum(s["wall_time_s"] for s in stages),
+        compile_time_s=sol.compile_time_s + sum(s["compile_time_s"] for s in stages),
         stages=stages + (dict(main, wall_time_s=sol.wall_time_s),),
     )
 
 
 def warm_start(mesh, energy, rho, u, domain, options: SolverOptions, reorder=None, resume=None):
-    """Run the warm start that `options` asks for (`SolverOptions.warm_start`):
-    `(mesh after it, options for the method with warm_start resolved, stage records or
-    None)`. With `resume` (a checkpoint file) the warm start is not run again: its mesh
-    and record are the checkpoint's (`ValueError` naming `resume` when the checkpoint's
-    run started from another mesh or had another warm start)."""
+    """Run the stages before the method that `options` asks for
+    (`SolverOptions.rebalance_boundary`, then `SolverOptions.warm_start`): `(mesh after
+    them, options for the method with warm_start resolved, stage records or None)`.
+    With `resume` (a checkpoint file) the warm start is not run again: its mesh and
+    record are the checkpoint's (`ValueError` naming `resume` when the checkpoint's run
+    started from another mesh or had another warm start); `rebalance_boundary`, which
+    is cheap and deterministic, is."""
+    origin = mesh
+    mesh, balance = _rebalanced(mesh, energy, rho, u, domain, options)
+    before = () if balance is None else (balance,)
     options = _resolve_warm_start(
         options, energy, u, mesh.n_points, host=_host_lloyd_unfit(mesh, energy, rho, domain) is None
     )
     if options.warm_start == 0:
-        return mesh, options, None
-    mesh, record = _lloyd_warm_start(mesh, energy, rho, domain, options, reorder, resume)
-    return mesh, options, (record,)
+        return mesh, options, before or None
+    mesh, record = _lloyd_warm_start(
+        mesh, energy, rho, domain, options, reorder, resume, origin=origin
+    )
+    return mesh, options, before + (record,)
 
 
 WARM_START_MIN_POINTS = 5000
@@ -789,16 +868,18 @@ def _resolve_warm_start(
     return dataclasses.replace(options, warm_start=0)
 
 
-def _lloyd_warm_start(mesh, energy, rho, domain, options, reorder, resume=None):
+def _lloyd_warm_start(mesh, energy, rho, domain, options, reorder, resume=None, origin=None):
     """`options.warm_start` Lloyd iterations for an ODT run, with its density and
     boundary rule (`"host-lloyd"`: boundary held): `(mesh, stage record)`; read from
-    the checkpoint `resume` when given."""
+    the checkpoint `resume` when given (`origin`, default `mesh`: the run's mesh before
+    any host stage, which the checkpoint names)."""
     own = _own_fixed_point(energy)
     if own != "odt-fixed-point":
         raise OptionError("warm_start", "`warm_start` applies to the ODT energy only.")
     how = options.warm_start_method
     if resume is not None:
-        return _resumed_warm_start(resume, mesh, options, f"{how} (cvt) warm start")
+        start = mesh if origin is None else origin
+        return _resumed_warm_start(resume, start, options, f"{how} (cvt) warm start")
     if how == "host-lloyd":
         return _host_lloyd_warm_start(mesh, energy, rho, domain, options.warm_start)
     if not isinstance(energy, str):

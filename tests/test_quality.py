@@ -77,4 +77,5 @@ def test_small_odt_meshes_get_the_host_lloyd_warm_start():
     with pytest.raises(ValueError, match="warm_start_method"):
         dm.optimize(start, "odt", rho=bump, warm_start=5, warm_start_method="host-lloyd", **opts)
     dense = dm.optimize(start, "odt", rho=bump, max_steps=3, domain=sq, improve_angles=0)
-    assert dense.stages is None
+    # (the bump grades the boundary: `rebalance_boundary` runs, the warm start does not)
+    assert [s["stage"] for s in dense.stages] == ["rebalance_boundary", "odt-fixed-point"]

@@ -75,6 +75,15 @@ def _check_run(start, sol, min_angle=30.0, max_angle=120.0):
     kind = np.asarray(start.vertex_kind)
     p0, p1 = np.asarray(start.points), np.asarray(mesh.points)
     assert np.array_equal(p1[kind == K.CORNER], p0[kind == K.CORNER])
+    # `rebalance_boundary` may move vertices between the boundary and the interior:
+    # the tags are then the result's, checked against its geometry
+    stages = [s["stage"] for s in sol.stages or ()]
+    if "rebalance_boundary" in stages:
+        again = dm.Mesh.from_arrays(p1, np.asarray(mesh.triangles), domain=SQ)
+        kind = np.asarray(mesh.vertex_kind)
+        assert np.array_equal(np.asarray(again.vertex_kind), kind)
+    else:
+        assert np.array_equal(np.asarray(mesh.vertex_kind), kind)
     sl = kind == K.SLIDING
     on_side = np.minimum.reduce([p1[:, 0], p1[:, 1], 1 - p1[:, 0], 1 - p1[:, 1]])
     assert np.abs(on_side[sl]).max() <= 1e-12
