@@ -34,19 +34,32 @@ import diffmesh as dm
 
 # name: (energy, method, options). "default" is `optimize`'s defaults (robust solver
 # methods, the boundary trace, the ODT warm start: 100 CVT L-BFGS iterations before the
-# 200 of the method, `improve_angles` after it); "old" is the behaviour before them.
+# 200 of the method, `improve_angles` after it, `rebalance_boundary` before it, Lloyd
+# and CVT nonlinear-CG over-relaxed by 1.8); "old" is the behaviour before them.
 VARIANTS = {
     "odt-fixed-point, old (no warm start), 300 steps": (
         "odt",
         "odt-fixed-point",
-        dict(max_steps=300, warm_start=0, fix_boundary=True, improve_angles=0),
+        dict(
+            max_steps=300,
+            warm_start=0,
+            fix_boundary=True,
+            improve_angles=0,
+            rebalance_boundary=False,
+        ),
     ),
     "odt-fixed-point, no warm start, 200 steps": ("odt", "odt-fixed-point", dict(warm_start=0)),
     "odt-fixed-point, default (100 + 200 steps)": ("odt", "odt-fixed-point", dict()),
     "lbfgs (odt), old (optimistix, no warm start), 200 steps": (
         "odt",
         "lbfgs",
-        dict(robust=False, warm_start=0, fix_boundary=True, improve_angles=0),
+        dict(
+            robust=False,
+            warm_start=0,
+            fix_boundary=True,
+            improve_angles=0,
+            rebalance_boundary=False,
+        ),
     ),
     "lbfgs (odt), default (100 + 200 steps)": ("odt", "lbfgs", dict()),
     "nonlinear-cg (odt), default (100 + 200 steps)": ("odt", "nonlinear-cg", dict()),
@@ -54,16 +67,31 @@ VARIANTS = {
     "cvt-lloyd, old (sliding boundary), 300 steps": (
         "cvt",
         "cvt-lloyd",
-        dict(max_steps=300, boundary="slide", improve_angles=0),
+        dict(
+            max_steps=300,
+            boundary="slide",
+            improve_angles=0,
+            rebalance_boundary=False,
+            relaxation=1.0,
+        ),
     ),
     "cvt-lloyd, default, 300 steps": ("cvt", "cvt-lloyd", dict(max_steps=300)),
+    "cvt-lloyd, default, 600 steps": ("cvt", "cvt-lloyd", dict(max_steps=600)),
+    "cvt-lloyd, default, 800 steps": ("cvt", "cvt-lloyd", dict(max_steps=800)),
     "lbfgs (cvt), old (optimistix, sliding), 300 steps": (
         "cvt",
         "lbfgs",
-        dict(max_steps=300, robust=False, boundary="slide", improve_angles=0),
+        dict(
+            max_steps=300,
+            robust=False,
+            boundary="slide",
+            improve_angles=0,
+            rebalance_boundary=False,
+        ),
     ),
     "lbfgs (cvt), default, 300 steps": ("cvt", "lbfgs", dict(max_steps=300)),
     "nonlinear-cg (cvt), default, 300 steps": ("cvt", "nonlinear-cg", dict(max_steps=300)),
+    "nonlinear-cg (cvt), default, 800 steps": ("cvt", "nonlinear-cg", dict(max_steps=800)),
 }
 SMALL = [
     "odt-fixed-point, no warm start, 200 steps",

@@ -398,13 +398,12 @@ LLOYD_RELAXATION = 1.8
 """`SolverOptions.relaxation`'s default for Lloyd ($\\omega$; 1 for the ODT fixed point).
 Over-relaxing a fixed-point map speeds its slow, smooth modes by up to $\\omega$ and
 turns its fast ones into oscillations of factor $\\omega - 1$, so the gain stops short of
-2; each over-relaxed step is accepted only if the energy does not rise. Measured at
-N = 1e4 (issue 12's start, after `rebalance_boundary`), N E after 300 / 600 steps:
-seed 0: 0.16562 / 0.16525 at 1, 0.16532 / 0.16505 at 1.5, 0.16521 / 0.16494 at 1.8;
-seed 1: 0.16547 / 0.16513, 0.16521 / 0.16497, 0.16511 / 0.16486. Also CVT
-`nonlinear-cg` (robust), whose steps are Lloyd's: 300 steps, seeds 0 / 1: 0.16562 /
-0.16547 at 1, 0.16521 / 0.16511 at 1.8. Not L-BFGS, whose unit step is its model's:
-0.16468 / 0.16465 at 1, 0.16471 / 0.16470 at 1.8."""
+2; each over-relaxed step is accepted only if the energy does not rise. Measured
+(experiments/relaxation.py, N = 1e4, issue 12's start after `rebalance_boundary`, seeds
+0-2): Lloyd N E after 300 steps 0.16547-0.16562 at 1, 0.16521-0.16532 at 1.5,
+0.16511-0.16525 at 1.8 (600 steps: 0.16513-0.16525 at 1, 0.16486-0.16501 at 1.8). CVT
+`nonlinear-cg` (robust), whose steps are Lloyd's, the same. Not L-BFGS, whose unit step
+is its model's: 0.16465-0.16469 at 1, 0.16470-0.16471 at 1.8."""
 
 
 def make_optimizer(

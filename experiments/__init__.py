@@ -21,6 +21,7 @@ from . import (
     interpolation_rate,
     learn_density,
     quality,
+    relaxation,
 )
 from ._common import load, params, save
 
@@ -38,6 +39,7 @@ EXPERIMENTS = {
         gradient_recovery,
         learn_density,
         boundary_count,
+        relaxation,
     )
 }
 

@@ -41,8 +41,15 @@ def run(p: dict) -> dict:
         for seed in p["seeds"]:
             for method in p["methods"]:
                 for name, k in starts.items():
+                    # the start's count is what is measured: `rebalance_boundary`
+                    # (the default since) would give both starts the hexagonal one
                     sol = dm.optimize(
-                        _start(n, k, seed), "cvt", method, domain=sq, max_steps=int(p["steps"])
+                        _start(n, k, seed),
+                        "cvt",
+                        method,
+                        domain=sq,
+                        max_steps=int(p["steps"]),
+                        rebalance_boundary=False,
                     )
                     m = sol.mesh
                     rows.append(

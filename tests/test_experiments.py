@@ -102,6 +102,17 @@ def test_boundary_count_compares_the_two_starts(results):
         assert row["min_angle_deg"] > 0
 
 
+def test_relaxation_experiment_rows(results):
+    r = experiments.run_experiment("relaxation", smoke=True)
+    plain, relaxed = r["rows"]
+    assert (plain["relaxation"], relaxed["relaxation"]) == (1.0, 1.8)
+    assert plain["relaxed_steps"] == 0 and relaxed["relaxed_steps"] > 0
+    assert relaxed["iterations"] <= relaxed["steps"]
+    for row in (plain, relaxed):
+        assert 5 / (18 * 3**0.5) < row["NE_cvt"] < 0.2
+        assert row["min_angle_deg"] > 0
+
+
 def test_unknown_experiment():
     with pytest.raises(ValueError, match="unknown experiment"):
         experiments.run_experiment("nope")
