@@ -34,6 +34,8 @@ degrees; N E_CVT with cells clipped to the square.
   re-triangulations (the quality checks between them are not counted).
 
 Run:  python benchmarks/bench_time_to_quality.py --sizes 10000 100000 --seeds 0 1 --peer-budget-s 60
+(`--lloyd-steps 800`: our Lloyd's budget, about what it needs at 1e4; the others keep
+`--max-steps`).
 Writes benchmarks/results/time_to_quality.json and the table in benchmarks/README.md.
 """
 
@@ -96,8 +98,11 @@ def ours(start, energy, method, max_steps):
     )
     total = time.perf_counter() - t0
     h = sol.history
-    scale = start.n_triangles if energy == "odt" else start.n_points
-    first = first_at_quality(sol, start, energy)
+    # the method's mesh, not the start: `rebalance_boundary` changes the triangle count
+    # (measured: scaling by the start's understated N_T Q by 0.14 % at 1e4)
+    m = sol.mesh
+    scale = m.n_triangles if energy == "odt" else m.n_points
+    first = first_at_quality(sol, m, energy)
     stages = sol.stages or (dict(wall_time_s=sol.wall_time_s, compile_time_s=sol.compile_time_s),)
     warm = sum(st["n_steps"] for st in stages[:-1])
     k_end = dict(ends)
@@ -107,6 +112,7 @@ def ours(start, energy, method, max_steps):
         peer="diffmesh",
         energy=energy,
         method=f"{method} (default{', + warm start' if warm else ''})",
+        max_steps=max_steps,
         warm_start_steps=warm,
         iterations=sol.n_steps,
         result=sol.result_name,
@@ -125,7 +131,8 @@ def ours(start, energy, method, max_steps):
         s = k_end[max(k, 1)]
         # each stage's compile_time_s is its compilation plus one iteration: take the
         # compilation out, put one median iteration back (one per stage)
-        excl = s - float(sol.compile_time_s) + len(stages) * median_iter
+        compiled = sum(1 for st in stages if st.get("compile_time_s", 1.0) > 0)
+        excl = s - float(sol.compile_time_s) + compiled * median_iter
         row.update(first_at_quality=k, seconds=s, seconds_compile_excluded=excl)
     return row
 
@@ -259,6 +266,15 @@ def _s(x):
 def table(doc):
     metas = doc["meta"] if isinstance(doc["meta"], list) else [doc["meta"]]
     meta = metas[0]
+    lloyd = ", ".join(
+        sorted(
+            {
+                str(m["lloyd_steps"])
+                for m in metas
+                if m.get("lloyd_steps") not in (None, m["max_steps"])
+            }
+        )
+    )
     runs = "; ".join(
         f"{m['date']}, {m['cpus']} CPUs ({m['machine']}), Python {m['python']}: `{m['command']}`"
         for m in metas
@@ -266,7 +282,9 @@ def table(doc):
     lines = [
         f"Measured {runs}. Target: N·E_CVT ≤ "
         f"{TARGET['cvt']} (CVT) or N_T·Q_ODT ≤ {TARGET['odt']} (ODT) with min angle ≥ "
-        f"{MIN_ANGLE:.0f}°, within {meta['max_steps']} iterations (+ the ODT warm start"
+        f"{MIN_ANGLE:.0f}°, within {meta['max_steps']} iterations ("
+        + (f"our Lloyd: {lloyd} in the runs with `--lloyd-steps`; " if lloyd else "")
+        + "+ the ODT warm start"
         + (
             f"; a peer stops at its first check after {meta['peer_budget_s']:.0f} s"
             if meta.get("peer_budget_s") is not None
@@ -320,6 +338,13 @@ def main():
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--max-steps", type=int, default=300)
     ap.add_argument(
+        "--lloyd-steps",
+        type=int,
+        default=None,
+        help="iterations for our cvt-lloyd (default: --max-steps); Lloyd needs about 800 at "
+        "1e4 to reach the CVT target",
+    )
+    ap.add_argument(
         "--peer-budget-s",
         type=float,
         default=None,
@@ -334,6 +359,7 @@ def main():
         "is replaced) and its command to the file's list (same --max-steps and budget)",
     )
     args = ap.parse_args()
+    args.lloyd_steps = args.lloyd_steps or args.max_steps
     out = os.path.join(args.out, "time_to_quality.json")
     if args.table:
         with open(out) as fh:
@@ -361,7 +387,10 @@ def main():
     for n in args.sizes:
         for seed in args.seeds:
             start = issue_start(n, seed)
-            runs = [(ours, (start, e, m, args.max_steps)) for e, m in OURS]
+            runs = [
+                (ours, (start, e, m, args.lloyd_steps if m == "cvt-lloyd" else args.max_steps))
+                for e, m in OURS
+            ]
             if have_cgal:
                 runs.append((cgal, (start, args.max_steps, args.peer_budget_s)))
             runs.append((numpy_odt, (start, args.max_steps, args.peer_budget_s)))
@@ -378,6 +407,7 @@ def main():
         python=platform.python_version(),
         date=time.strftime("%Y-%m-%d"),
         max_steps=args.max_steps,
+        lloyd_steps=args.lloyd_steps,
         peer_budget_s=args.peer_budget_s,
         command=" ".join(["benchmarks/bench_time_to_quality.py", *sys.argv[1:]]),
     )
