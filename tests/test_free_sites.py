@@ -158,12 +158,17 @@ def test_free_site_lloyd_step_is_the_oracle_centroid():
     sol = dm.optimize(dm.delaunay(sites), "cvt", "cvt-lloyd", domain=dom, max_steps=1)
     _, c, _ = clipped_voronoi_moments(sites, dom.vertices)
     p = np.asarray(sol.mesh.points)[:150]
-    # a Lloyd step moves each site straight to its centroid (as far as the step
-    # size), except the sites the search holds this once, because a triangle of
-    # theirs would invert before half the step
+    # a Lloyd step moves each site straight towards its centroid, by the step size
+    # (`relaxation` included), except the sites the search slows or holds this once,
+    # because a triangle of theirs would invert before half the step (`hold_blocking`):
+    # those move along the same line, less far
     step = p - sites
     to_c = c - sites
-    moved = np.linalg.norm(step, axis=1) > 0
-    assert moved.mean() > 0.8
     alpha = float(sol.history["step_size"][1])
-    np.testing.assert_allclose(step[moved], alpha * to_c[moved], atol=1e-10)
+    full = np.all(np.abs(step - alpha * to_c) <= 1e-10, axis=1)
+    assert full.mean() > 0.9
+    rest = ~full
+    cross = step[rest, 0] * to_c[rest, 1] - step[rest, 1] * to_c[rest, 0]
+    assert np.abs(cross).max(initial=0.0) <= 1e-12
+    t = np.sum(step[rest] * to_c[rest], axis=1) / (alpha * np.sum(to_c[rest] ** 2, axis=1))
+    assert np.all((t >= -1e-12) & (t < 1.0))
