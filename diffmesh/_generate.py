@@ -139,8 +139,7 @@ def _coarse_start(domain, n, levels, seed, rho=None):
     steps on its size; the count after splitting is exact, so only the start's boundary
     spacing makes it inexact); interior points distributed as $\\rho^{1/2}$ when a
     density is given (`vertex_weight`)."""
-    uniform = rho is None or isinstance(as_density(rho), Uniform)
-    weight = None if uniform else vertex_weight(rho)
+    weight = vertex_weight(rho)
     n0 = max(8, round(n / 4**levels))
     best = None
     for _ in range(4):

@@ -27,7 +27,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from ._density import as_density
+from ._density import Uniform, as_density
 from ._domain import Polygon
 from ._host_lloyd import host_delaunay
 from ._initial import _spacing, _weighted_spacing
@@ -52,8 +52,10 @@ def vertex_weight(rho):
     against 0.606 for $\\rho^{1/2}$. The start's boundary points are graded too
     (`initial_mesh(weight=...)`): with the interior alone graded, the sides kept the
     mean spacing and the sparse side's boundary triangles ended at 27.5 degrees (37.8
-    with both)."""
+    with both). `None` for a uniform $\\rho$ (`None` or `Uniform`): the uniform spacing."""
     density = as_density(rho)
+    if isinstance(density, Uniform):
+        return None
     return lambda x: np.sqrt(np.maximum(np.asarray(density(jnp.asarray(x))), 0.0))
 
 
@@ -189,8 +191,8 @@ def rebalance_boundary(
     new_p = p.copy()
     for s in np.flatnonzero(off):  # the domain's segments that change
         on_s = np.flatnonzero(sliding & (seg_of == s))
+        vec = segs[s, 1] - segs[s, 0]
         if delta[s] < 0:
-            vec = segs[s, 1] - segs[s, 0]
             t = (p[on_s] - segs[s, 0]) @ vec
             on_s = on_s[np.argsort(t)]
             # the surplus taken evenly along the segment, not from one end
@@ -207,7 +209,6 @@ def rebalance_boundary(
             free[grab] = False
             taken.append(grab)
             keep = np.concatenate([on_s, grab])
-        vec = segs[s, 1] - segs[s, 0]
         keep = keep[np.argsort((p[keep] - segs[s, 0]) @ vec)]
         new_p[keep] = _placed(segs[s], cum[s], keep.size)
         kind[keep] = VertexKind.SLIDING

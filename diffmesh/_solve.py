@@ -34,7 +34,7 @@ from . import _checkpoint
 from ._angles import improve_angles
 from ._boundary import collapse_floor, local_spacing, trace_targets
 from ._checkpoint import checkpoints
-from ._density import Uniform, as_density
+from ._density import Uniform
 from ._domain import Polygon
 from ._dtype import rounding_floor
 from ._energy._base import AbstractEnergy, CVTEnergy, ODTEnergy
@@ -643,19 +643,40 @@ def _delaunay_energy(energy, u=None) -> bool:
     )
 
 
+def _host_mesh_unfit(domain, mesh: Mesh) -> str | None:
+    """Why a host stage that re-triangulates with Triangle (`improve_angles`,
+    `rebalance_boundary`, the `"host-lloyd"` warm start) cannot take this mesh and
+    domain, or `None`: it needs the `domain` and an unsharded, unpadded mesh without
+    free sites."""
+    if not isinstance(domain, Polygon):
+        return "it needs the `domain` (a Polygon) to re-triangulate"
+    tri = getattr(mesh.triangles, "is_fully_addressable", True) and np.asarray(mesh.triangles)
+    if tri is False or sharded_devices(mesh) is not None or is_padding(tri).any():
+        return "it needs an unsharded mesh without padding"
+    if (np.asarray(mesh.vertex_kind) == VertexKind.GHOST).any():
+        return "it does not serve free sites (ghost vertices)"
+    return None
+
+
+def _checked_against(domain: Polygon, mesh: Mesh) -> None:
+    """The checks `make_optimizer` makes of the mesh against the domain, run by a host
+    stage before any work (re-tagging raises when the mesh does not match it)."""
+    Mesh.from_arrays(np.asarray(mesh.points), np.asarray(mesh.triangles), domain=domain)
+
+
+def _rho_of(energy, rho):
+    """The density of the run: the energy's own when it is an energy object."""
+    return rho if isinstance(energy, str) else getattr(energy, "rho", rho)
+
+
 def _retriangulation_unfit(delaunay: bool, options: SolverOptions, domain, mesh) -> str | None:
     """Why the host stages that re-triangulate to constrained Delaunay (`improve_angles`,
     `rebalance_boundary`) cannot serve this run, or `None` when they can."""
-    kind = np.asarray(mesh.vertex_kind)
-    tri = getattr(mesh.triangles, "is_fully_addressable", True) and np.asarray(mesh.triangles)
     if not (delaunay and options.flip != "never"):
         return "it re-triangulates to Delaunay: the CVT energy or ODT with u = |x|^2, with flips"
-    if not isinstance(domain, Polygon):
-        return "it needs the `domain` (a Polygon) to re-triangulate"
-    if tri is False or sharded_devices(mesh) is not None or is_padding(tri).any():
-        return "it needs an unsharded mesh without padding"
-    if (kind == VertexKind.GHOST).any():
-        return "it does not serve free sites (ghost vertices)"
+    why = _host_mesh_unfit(domain, mesh)
+    if why is not None:
+        return why
     if int(np.asarray(mesh.constrained).sum()) != int((np.asarray(mesh.neighbors) < 0).sum()):
         return "it keeps only the boundary segments, and this mesh has constrained interior edges"
     return None
@@ -688,15 +709,9 @@ def _rebalanced(mesh: Mesh, energy, rho, u, domain, options: SolverOptions):
                 "rebalance_boundary", f"`rebalance_boundary` does not apply here: {why}."
             )
         return mesh, None
-    # the checks `make_optimizer` makes of the mesh against the domain, before any work
-    # (re-tagging raises when the mesh does not match it)
-    Mesh.from_arrays(np.asarray(mesh.points), np.asarray(mesh.triangles), domain=domain)
-    if not isinstance(energy, str):
-        rho = getattr(energy, "rho", rho)
-    density = as_density(rho)
-    weight = None if isinstance(density, Uniform) else vertex_weight(density)
+    _checked_against(domain, mesh)
     t = time.perf_counter()
-    out, record = rebalance_boundary(mesh, domain, weight)
+    out, record = rebalance_boundary(mesh, domain, vertex_weight(_rho_of(energy, rho)))
     if out is mesh:
         return mesh, None
     record = dict(
@@ -830,18 +845,10 @@ def _host_lloyd_unfit(mesh: Mesh, energy, rho, domain) -> str | None:
     """Why the `"host-lloyd"` warm start cannot serve this run, or `None` when it can:
     it needs a uniform density, the `domain`, and an unsharded, unpadded mesh without
     free sites."""
-    if not isinstance(energy, str):
-        rho = getattr(energy, "rho", rho)
+    rho = _rho_of(energy, rho)
     if not (rho is None or isinstance(rho, Uniform)):
         return "it has no density (uniform rho only)"
-    if not isinstance(domain, Polygon):
-        return "it needs the `domain` (a Polygon) to re-triangulate"
-    tri = getattr(mesh.triangles, "is_fully_addressable", True) and np.asarray(mesh.triangles)
-    if tri is False or sharded_devices(mesh) is not None or is_padding(tri).any():
-        return "it needs an unsharded mesh without padding"
-    if (np.asarray(mesh.vertex_kind) == VertexKind.GHOST).any():
-        return "it does not serve free sites (ghost vertices)"
-    return None
+    return _host_mesh_unfit(domain, mesh)
 
 
 def _resolve_warm_start(
@@ -881,11 +888,15 @@ def _lloyd_warm_start(mesh, energy, rho, domain, options, reorder, resume=None, 
         return _resumed_warm_start(resume, start, options, f"{how} (cvt) warm start")
     if how == "host-lloyd":
         return _host_lloyd_warm_start(mesh, energy, rho, domain, options.warm_start)
-    if not isinstance(energy, str):
-        rho = energy.rho
-    # the warm start's mesh goes on to the method: no angle step in between
+    rho = _rho_of(energy, rho)
+    # the warm start's mesh goes on to the method: no angle step in between, and no
+    # second rebalance (`warm_start` ran it on this mesh, with the same options)
     lloyd = dataclasses.replace(
-        options, max_steps=options.warm_start, warm_start=0, improve_angles=0
+        options,
+        max_steps=options.warm_start,
+        warm_start=0,
+        improve_angles=0,
+        rebalance_boundary=False,
     )
     cvt = _energy_by_name("cvt", rho, None, domain, lloyd)
     sol = optimize(mesh, cvt, how, domain=domain, reorder=reorder, options=lloyd)
@@ -908,9 +919,7 @@ def _host_lloyd_warm_start(mesh: Mesh, energy, rho, domain, steps: int):
         raise OptionError(
             "warm_start_method", f"`warm_start_method='host-lloyd'` does not apply here: {why}."
         )
-    # the checks `make_optimizer` makes of the mesh against the domain, before any work
-    # (re-tagging raises when the mesh does not match it)
-    Mesh.from_arrays(np.asarray(mesh.points), np.asarray(mesh.triangles), domain=domain)
+    _checked_against(domain, mesh)
     t = time.perf_counter()
     held = np.asarray(mesh.vertex_kind) != VertexKind.INTERIOR
     p, tri, nbr, converged, history = host_lloyd(
