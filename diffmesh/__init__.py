@@ -8,6 +8,8 @@ This namespace lists what a user calls. Kernels, reference oracles and the loop'
 are in `diffmesh.internal` (no stability promise).
 """
 
+from typing import TYPE_CHECKING
+
 import jax as _jax
 
 
@@ -76,7 +78,6 @@ from ._geometry import (
     signed_areas as signed_areas,
 )
 from ._hull import convex_hull as convex_hull
-from ._implicit import optimized_points as optimized_points
 from ._initial import boundary_points as boundary_points, initial_mesh as initial_mesh
 from ._locate import (
     interpolate as interpolate,
@@ -154,7 +155,20 @@ _MOVED = (
 )
 
 
+# Loaded on first use: the implicit derivative brings optimistix's and lineax's imports
+# (0.17 s measured, a twelfth of `import diffmesh`), which the loop's default methods
+# never need.
+_LAZY = {"optimized_points": "._implicit"}
+
+if TYPE_CHECKING:
+    from ._implicit import optimized_points as optimized_points
+
+
 def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name], __name__), name)
     if name in _MOVED:
         import warnings
 

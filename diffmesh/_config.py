@@ -414,12 +414,14 @@ def hydra_message(e: BaseException) -> str:
 
 
 def _compose(overrides: list[str]) -> DictConfig:
-    from hydra import compose, initialize
+    from hydra import compose, initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
 
     if GlobalHydra.instance().is_initialized():  # inside a multirun's job
         return compose(CONFIG_NAME, overrides)
-    with initialize(version_base=None, config_path=None):
+    # every config is in the ConfigStore, so no search path is needed: Hydra's
+    # `initialize` would find its caller's file through `inspect.stack()` (0.08 s)
+    with initialize_config_module(config_module="diffmesh", job_name="diffmesh", version_base=None):
         return compose(CONFIG_NAME, overrides)
 
 

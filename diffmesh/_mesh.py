@@ -212,14 +212,25 @@ class Mesh(eqx.Module):
             kind[f] = VertexKind.FIXED
             seg_of[f] = -1
         return cls(
-            points=jnp.asarray(pts),
-            triangles=jnp.asarray(tri, dtype=jnp.int32),
-            neighbors=jnp.asarray(nbr, dtype=jnp.int32),
-            constrained=jnp.asarray(constrained),
-            vertex_kind=jnp.asarray(kind, dtype=jnp.int32),
-            vertex_segment=jnp.asarray(seg_of, dtype=jnp.int32),
-            segments=jnp.asarray(segments, dtype=pts.dtype).reshape(-1, 2, 2),
+            points=device_array(pts),
+            triangles=device_array(tri, np.int32),
+            neighbors=device_array(nbr, np.int32),
+            constrained=device_array(constrained),
+            vertex_kind=device_array(kind, np.int32),
+            vertex_segment=device_array(seg_of, np.int32),
+            segments=device_array(np.asarray(segments, dtype=pts.dtype).reshape(-1, 2, 2)),
         )
+
+
+def device_array(x, dtype=None) -> jax.Array:
+    """Host data `x` (NumPy or a scalar) as a `jax.Array` on the default device, by
+    `jax.device_put`: `jnp.asarray` of a NumPy array compiles and runs a small program
+    per shape and dtype (jax 0.10: `lax.stage`, `convert_element_type`), about 10 ms each
+    in a fresh process, for a copy that `device_put` makes without one. A `jax.Array`
+    or tracer goes through `jnp.asarray`."""
+    if isinstance(x, jax.Array | jax.core.Tracer):
+        return jnp.asarray(x, dtype=dtype)
+    return jax.device_put(np.asarray(x, dtype=dtype))
 
 
 def host_array(x) -> np.ndarray:
@@ -326,13 +337,13 @@ def spatial_order(mesh: Mesh) -> tuple[Mesh, np.ndarray]:
     nbr = host_array(mesh.neighbors)[t_order]
     nbr = np.where(nbr >= 0, t_rank[np.maximum(nbr, 0)], -1)
     out = mesh.replace(
-        points=jnp.asarray(pts[order]),
-        triangles=jnp.asarray(tri[t_order], dtype=jnp.int32),
-        neighbors=jnp.asarray(nbr, dtype=jnp.int32),
-        constrained=jnp.asarray(host_array(mesh.constrained)[t_order]),
-        vertex_kind=jnp.asarray(host_array(mesh.vertex_kind)[order]),
-        vertex_segment=jnp.asarray(host_array(mesh.vertex_segment)[order]),
-        segments=jnp.asarray(host_array(mesh.segments)),
+        points=device_array(pts[order]),
+        triangles=device_array(tri[t_order], np.int32),
+        neighbors=device_array(nbr, np.int32),
+        constrained=device_array(host_array(mesh.constrained)[t_order]),
+        vertex_kind=device_array(host_array(mesh.vertex_kind)[order]),
+        vertex_segment=device_array(host_array(mesh.vertex_segment)[order]),
+        segments=device_array(host_array(mesh.segments)),
     )
     return out, order
 
@@ -347,13 +358,13 @@ def restore_order(mesh: Mesh, order: np.ndarray) -> Mesh:
     seg = np.empty(n, dtype=np.int32)
     seg[order] = host_array(mesh.vertex_segment)
     return mesh.replace(
-        points=jnp.asarray(pts),
-        triangles=jnp.asarray(order[host_array(mesh.triangles)], dtype=jnp.int32),
-        neighbors=jnp.asarray(host_array(mesh.neighbors)),
-        constrained=jnp.asarray(host_array(mesh.constrained)),
-        vertex_kind=jnp.asarray(kind),
-        vertex_segment=jnp.asarray(seg),
-        segments=jnp.asarray(host_array(mesh.segments)),
+        points=device_array(pts),
+        triangles=device_array(order[host_array(mesh.triangles)], np.int32),
+        neighbors=device_array(host_array(mesh.neighbors)),
+        constrained=device_array(host_array(mesh.constrained)),
+        vertex_kind=device_array(kind),
+        vertex_segment=device_array(seg),
+        segments=device_array(host_array(mesh.segments)),
     )
 
 

@@ -9,13 +9,11 @@ the mesh by the problem's schedule (`Problem.flip_if_due`).
 from __future__ import annotations
 
 import abc
-from collections.abc import Callable
 from typing import ClassVar
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import optimistix as optx
 
 from ._descent import diagonal_newton_direction
 from ._dtype import for_predicates
@@ -103,30 +101,12 @@ class FixedPoint(AbstractMethod):
         )
 
 
-class _ArmijoGradientDescent(optx.AbstractGradientDescent):
-    """Steepest descent with a backtracking Armijo line search (optimistix's
-    `GradientDescent` uses a fixed learning rate, which could accept an inverted mesh)."""
+def make_minimiser(method: str) -> eqx.Module:
+    """The optimistix minimiser of a method name (`_minimisers.py`, imported here: the
+    fixed-point methods never load optimistix)."""
+    from ._minimisers import make_minimiser
 
-    rtol: float
-    atol: float
-    norm: Callable = optx.max_norm
-    descent: optx.SteepestDescent = optx.SteepestDescent()
-    search: optx.BacktrackingArmijo = optx.BacktrackingArmijo()
-
-
-def make_minimiser(method: str) -> optx.AbstractMinimiser:
-    """The optimistix minimiser of a method name. Its own tolerances are never met: the
-    loop decides termination."""
-    tol = dict(rtol=1e-14, atol=1e-300)
-    if method == "lbfgs":
-        return optx.LBFGS(**tol)
-    if method == "bfgs":
-        return optx.BFGS(**tol)
-    if method == "nonlinear-cg":
-        return optx.NonlinearCG(**tol)
-    if method == "gradient-descent":
-        return _ArmijoGradientDescent(**tol)
-    raise ValueError(f"no optimistix minimiser for method {method!r}.")
+    return make_minimiser(method)
 
 
 class Minimiser(AbstractMethod):
@@ -145,7 +125,7 @@ class Minimiser(AbstractMethod):
     the energies and gradients it sees are evaluated at the float32 points.
     """
 
-    solver: optx.AbstractMinimiser
+    solver: eqx.Module  # an `optimistix.AbstractMinimiser`
     memory: str = eqx.field(static=True, default="keep")
     stall_patience: ClassVar[int] = 20
     needs_update: ClassVar[bool] = False

@@ -4,6 +4,8 @@ For tests, benchmarks and people extending diffmesh; no stability promise (the p
 is `diffmesh`). Each name is documented where it is defined.
 """
 
+from typing import TYPE_CHECKING
+
 from ._boundary import local_spacing as local_spacing
 from ._delaunay import lower_hull_triangles as lower_hull_triangles
 from ._density import check_density as check_density
@@ -35,7 +37,6 @@ from ._free import (
     has_ghosts as has_ghosts,
     restricted_triangles as restricted_triangles,
 )
-from ._implicit import jaxopt_minimize as jaxopt_minimize
 from ._mesh import host_array as host_array, is_padding as is_padding
 from ._methods import (
     AbstractMethod as AbstractMethod,
@@ -63,3 +64,16 @@ from ._voronoi import (
     halfplanes as halfplanes,
     vertex_rings as vertex_rings,
 )
+
+
+if TYPE_CHECKING:
+    from ._implicit import jaxopt_minimize as jaxopt_minimize
+
+
+def __getattr__(name):
+    # loaded on first use, with optimistix and lineax (`diffmesh.__init__`, `_LAZY`)
+    if name == "jaxopt_minimize":
+        from ._implicit import jaxopt_minimize
+
+        return jaxopt_minimize
+    raise AttributeError(f"module 'diffmesh.internal' has no attribute {name!r}")
