@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import sys
 
-from ._cli import main
+from ._cli import console_main
 
 
 if __name__ == "__main__":
     argv = sys.argv[1:]
-    raise SystemExit(main(argv if argv else ["run"], program=True))
+    console_main(argv if argv else ["run"])

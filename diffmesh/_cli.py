@@ -592,14 +592,33 @@ def compilation_cache_dir(environ=None) -> str | None:
     )
 
 
+TRACE_CACHE_ENV = "DIFFMESH_TRACE_CACHE"
+"""A folder for the cache of traced programs (`_trace_cache.py`), or `off`."""
+
+
+def trace_cache_path(jax_cache: str, environ=None) -> str | None:
+    """Where `diffmesh run` keeps its traced programs, which a warm run loads instead of
+    tracing them again (`_trace_cache.py`): `$DIFFMESH_TRACE_CACHE` (`off` for none),
+    else the folder `diffmesh-traces` in JAX's cache folder `jax_cache`."""
+    environ = os.environ if environ is None else environ
+    value = environ.get(TRACE_CACHE_ENV, "").strip()
+    if value.lower() in ("off", "0", "false", "no", "none"):
+        return None
+    return value or os.path.join(jax_cache, "diffmesh-traces")
+
+
 def enable_compilation_cache() -> str | None:
     """Turn JAX's persistent compilation cache on for this process and its children (the
-    launchers' workers inherit the environment); returns the folder, `None` when off."""
+    launchers' workers inherit the environment), and the trace cache beside it
+    (`trace_cache_path`); returns JAX's folder, `None` when off (both are)."""
     import jax
+
+    from ._trace_cache import enable_trace_cache
 
     path = compilation_cache_dir()
     if path is None:
         jax.config.update("jax_enable_compilation_cache", False)
+        enable_trace_cache(None)
         return None
     os.environ["JAX_COMPILATION_CACHE_DIR"] = path
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", _CACHE_MIN_COMPILE_TIME_S)
@@ -608,6 +627,7 @@ def enable_compilation_cache() -> str | None:
         "jax_persistent_cache_min_compile_time_secs",
         float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
     )
+    enable_trace_cache(trace_cache_path(path))
     return path
 
 
@@ -632,3 +652,27 @@ def main(argv=None, *, program: bool | None = None) -> int:
     except Exception as e:
         print(f"run failed: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
+
+
+def console_main(argv=None) -> None:
+    """The `diffmesh` console script (and `python -m diffmesh`): `main`, then an exit that
+    skips the interpreter's teardown when nothing is left to finish.
+
+    Why: after a run, Python's teardown (freeing modules and XLA's compiled programs and
+    clients, one object at a time) took 0.45 s of the default job's 5.8 s, measured on
+    this machine. The exit flushes the standard streams and runs the `atexit` handlers
+    (JAX's, logging's, a launcher's), as a normal exit does; every file is already
+    written and closed (`io.write_bytes_atomic`). With a thread still running, the exit
+    is the normal one, which waits for it.
+    """
+    code = main(argv, program=True)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    if threading.active_count() > 1:
+        raise SystemExit(code)
+    import atexit
+
+    atexit._run_exitfuncs()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -31,6 +31,7 @@ from ._solve import (
     with_improved_angles,
     with_stages,
 )
+from ._trace_cache import session as trace_session, session_tag
 from .io import write_bytes_atomic, write_mesh, write_text_atomic
 
 
@@ -231,6 +232,15 @@ def run_experiment(
 
     **Returns:** `(metrics dict, output folder)`.
     """
+    # the programs are those of the experiment: where the results go does not matter
+    program = OmegaConf.to_yaml(
+        {k: cfg[k] for k in cfg if k not in ("output", "output_dir", "name")}, resolve=True
+    )
+    with trace_session(session_tag(program)):
+        return _run_experiment(cfg, output_dir, progress, stop)
+
+
+def _run_experiment(cfg, output_dir, progress, stop):
     out = Path(output_dir or cfg.output_dir or default_output_dir(cfg.name))
     every, resume = cfg.output.checkpoint_every, bool(cfg.output.resume)
     if resume and not (out / CHECKPOINT_NAME).is_file():

@@ -67,6 +67,7 @@ from ._safeguarded import RULES as SAFEGUARDED_RULES, Safeguarded
 from ._search import FeasibleBacktracking, hold_blocking
 from ._shard import shard_mesh, sharded_devices
 from ._solution import HISTORY_KEYS, Result, Solution
+from ._trace_cache import persistent_jit
 from ._voronoi import halfplanes
 
 
@@ -290,7 +291,7 @@ class Optimizer(eqx.Module):
         return Solution(mesh=c.mesh, result=c.result, n_steps=c.k, history=c.history)
 
 
-@eqx.filter_jit
+@persistent_jit
 def _jit_init(opt, mesh, raw=None):
     return opt.init(mesh, raw)
 
@@ -325,7 +326,7 @@ def _host_evaluation(opt: Optimizer, mesh: Mesh):
     return jnp.asarray(v * e), jnp.asarray(v * g), jnp.asarray(c)
 
 
-@eqx.filter_jit
+@persistent_jit
 def _jit_run(opt, carry, stop_at):
     return opt.run(carry, stop_at)
 
@@ -1041,7 +1042,7 @@ def drive(
     else:
         # a resumed carry: chunks end at multiples of `chunk` again
         first = min((int(carry.k) // chunk + 1) * chunk, max_steps)
-    carry = jax.block_until_ready(_jit_run(opt, carry, jnp.int32(first)))
+    carry = jax.block_until_ready(_jit_run(opt, carry, np.int32(first)))
     compile_and_first = time.perf_counter() - t0
     t1 = time.perf_counter()
     saved_at = None
@@ -1076,7 +1077,7 @@ def drive(
             checkpoint(carry, now=True)
             break
         target = (int(carry.k) // chunk + 1) * chunk
-        carry = jax.block_until_ready(_jit_run(opt, carry, jnp.int32(target)))
+        carry = jax.block_until_ready(_jit_run(opt, carry, np.int32(target)))
         checkpoint(carry)
         if on_chunk is not None:
             on_chunk(carry)

@@ -381,7 +381,8 @@ def test_joblib_launcher_runs_jobs_in_two_workers(tmp_path, capsys):
 def test_compilation_cache_is_on_by_default_with_an_opt_out(tmp_path, monkeypatch):
     import jax
 
-    from diffmesh._cli import compilation_cache_dir, enable_compilation_cache
+    from diffmesh._cli import compilation_cache_dir, enable_compilation_cache, trace_cache_path
+    from diffmesh._trace_cache import enable_trace_cache, trace_cache_dir
 
     home = os.path.join(os.path.expanduser("~"), ".cache", "diffmesh", "jax")
     assert compilation_cache_dir({}) == home
@@ -401,14 +402,25 @@ def test_compilation_cache_is_on_by_default_with_an_opt_out(tmp_path, monkeypatc
     monkeypatch.setenv("DIFFMESH_JAX_CACHE", str(tmp_path))
     monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", "unused")
     monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.25")
+    # the cache of traced programs sits in JAX's folder, with its own opt-out
+    assert trace_cache_path("/j", {}) == os.path.join("/j", "diffmesh-traces")
+    assert trace_cache_path("/j", {"DIFFMESH_TRACE_CACHE": "/t"}) == "/t"
+    assert trace_cache_path("/j", {"DIFFMESH_TRACE_CACHE": "off"}) is None
     try:
         assert enable_compilation_cache() == str(tmp_path)
         assert jax.config.jax_compilation_cache_dir == str(tmp_path)
         assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(tmp_path)  # for the workers
         assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.25
+        assert trace_cache_dir() == tmp_path / "diffmesh-traces"
+        monkeypatch.setenv("DIFFMESH_TRACE_CACHE", "off")
+        enable_compilation_cache()
+        assert trace_cache_dir() is None and jax.config.jax_compilation_cache_dir
+        monkeypatch.setenv("DIFFMESH_TRACE_CACHE", str(tmp_path / "t"))
         monkeypatch.setenv("DIFFMESH_JAX_CACHE", "off")
         assert enable_compilation_cache() is None
         assert not jax.config.jax_enable_compilation_cache
+        assert trace_cache_dir() is None  # off with JAX's
     finally:
+        enable_trace_cache(None)
         for name, value in before.items():
             jax.config.update(name, value)
