@@ -4,6 +4,7 @@ largest step that keeps every triangle positively oriented."""
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._fast import corner_xy
@@ -217,3 +218,53 @@ def trace_targets(mesh: Mesh, rho=None, *, exponent: float = 0.25) -> Float[Arra
     t = grid[lo] + z * (grid[hi] - grid[lo])
     target = a[s] + t[:, None] * ab
     return jnp.where(sliding[:, None], target, p)
+
+
+def host_trace_targets(
+    points: np.ndarray,
+    segments: np.ndarray,
+    vertex_kind: np.ndarray,
+    vertex_segment: np.ndarray,
+    weight: float = 1.0,
+) -> np.ndarray:
+    """`trace_targets` for a uniform density on the host, in NumPy, step for step
+    (the trace weight $\\rho^{\\beta}$ is the constant `weight`): equal to it to rounding.
+
+    Why: `Optimizer.init` computes the targets once, and compiling `trace_targets` (a
+    sort and a search) was 0.43 s of `init`'s 0.63 s of compile at 2,000 vertices."""
+    p = np.asarray(points, dtype=np.float64)
+    seg = np.asarray(segments, dtype=np.float64)
+    n_seg = seg.shape[0]
+    if n_seg == 0:
+        return p
+    a, b = seg[:, 0], seg[:, 1]
+    tau = np.linspace(0.0, 1.0, TRACE_SAMPLES)
+    w = np.full((n_seg, TRACE_SAMPLES), float(weight))
+    cum = np.cumsum(0.5 * (w[:, 1:] + w[:, :-1]), axis=1)
+    cdf = np.concatenate([np.zeros((n_seg, 1)), cum], axis=1)
+    cdf = cdf / np.maximum(cdf[:, -1:], np.finfo(np.float64).tiny)
+    sliding = np.asarray(vertex_kind) == VertexKind.SLIDING
+    s = np.where(sliding, np.asarray(vertex_segment), 0)
+    ab = b[s] - a[s]
+    arc = np.sum((p - a[s]) * ab, axis=-1) / np.sum(ab * ab, axis=-1)
+    # order along each segment; non-sliding vertices sort last
+    key = np.where(sliding, 2.0 * s + np.clip(arc, 0.0, 1.0), 2.0 * n_seg + 1.0)
+    order = np.argsort(key, kind="stable")
+    position = np.empty(p.shape[0], np.int64)
+    position[order] = np.arange(p.shape[0])
+    count = np.bincount(s[sliding], minlength=n_seg)
+    first = np.cumsum(count) - count
+    rank = position - first[s]
+    frac = (rank + 1) / (count[s] + 1)
+    # invert each segment's CDF: one monotone table, segment j's values shifted by j
+    table = (cdf + np.arange(n_seg)[:, None]).reshape(-1)
+    q = s + frac
+    hi = np.clip(np.searchsorted(table, q, side="left"), 1, table.shape[0] - 1)
+    lo = hi - 1
+    t_lo, t_hi = table[lo], table[hi]
+    gap = np.where(t_hi > t_lo, t_hi - t_lo, 1.0)
+    z = np.clip((q - t_lo) / gap, 0.0, 1.0)
+    grid = np.tile(tau, n_seg)
+    t = grid[lo] + z * (grid[hi] - grid[lo])
+    target = a[s] + t[:, None] * ab
+    return np.where(sliding[:, None], target, p)

@@ -183,6 +183,46 @@ def host_cvt_evaluation(
     return float(second.sum()), 2.0 * area[:, None] * (points - centroid), centroid
 
 
+def host_odt_evaluation(
+    points: np.ndarray, tri: np.ndarray, nbr: np.ndarray
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """The closed-form ODT energy ($u = \\|x\\|^2$, $\\rho = 1$), its gradient at interior
+    vertices and the ODT update, on the host: `internal.odt_closed_form_fused` in NumPy,
+    term for term (``001_29beb783ef663dcb.txt`` Lemma 5:
+    $E = \\sum_\\tau \\frac{|\\tau|}{12} \\sum_{e\\subset\\tau}\\ell_e^2$; the update
+    $p_i^* = \\sum_{\\tau\\ni p_i} |\\tau|\\,c'_\\tau / \\sum_{\\tau\\ni p_i} |\\tau|$, $c'$ the
+    circumcentre, or the centroid for an obtuse triangle with a boundary edge), the
+    per-vertex sums in another order: equal to it to rounding.
+
+    **Returns:** `(energy, gradient (n, 2), update (n, 2))`.
+    """
+    n = points.shape[0]
+    P = points[tri]
+    xs, ys = P[:, :, 0].T, P[:, :, 1].T
+    e1x, e1y = xs[1] - xs[0], ys[1] - ys[0]
+    e2x, e2y = xs[2] - xs[0], ys[2] - ys[0]
+    fx, fy = xs[2] - xs[1], ys[2] - ys[1]
+    two_area = e1x * e2y - e1y * e2x
+    area = 0.5 * two_area
+    l1, l2, l3 = e1x * e1x + e1y * e1y, e2x * e2x + e2y * e2y, fx * fx + fy * fy
+    energy = float(np.sum(area * (l1 + l2 + l3)) / 12.0)
+    denom2 = 2.0 * np.where(two_area == 0, 1.0, two_area)
+    ux = (e2y * l1 - e1y * l2) / denom2
+    uy = (e1x * l2 - e2x * l1) / denom2
+    obtuse = (e1x * e2x + e1y * e2y < 0) | (fx * e1x + fy * e1y > 0) | (fx * e2x + fy * e2y < 0)
+    centroid = (nbr < 0).any(axis=1) & obtuse
+    vx = np.where(centroid, (e1x + e2x) / 3.0, ux)
+    vy = np.where(centroid, (e1y + e2y) / 3.0, uy)
+    cols = [area, area * (xs[0] + vx), area * (ys[0] + vy), area * (ux - vx), area * (uy - vy)]
+    flat = tri.ravel()
+    sums = np.stack([np.bincount(flat, weights=np.repeat(c, 3), minlength=n) for c in cols], axis=1)
+    denom, num = sums[:, 0], sums[:, 1:3]
+    safe = np.where(denom > 0, denom, 1.0)
+    update = np.where((denom > 0)[:, None], num / safe[:, None], points)
+    grad = (2.0 / 3.0) * (denom[:, None] * points - num - sums[:, 3:5])
+    return energy, grad, update
+
+
 def _clipped_pieces(points, tri, cc, edges):
     """Area, first moment and second moment about their vertex of the pieces of the
     triangles `tri` (circumcentres `cc`) clipped to the convex domain, summed per vertex.

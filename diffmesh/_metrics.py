@@ -251,6 +251,49 @@ def _quality(mesh):
     }
 
 
+def host_mesh_quality(points, triangles, *, rtol: float = 1e-12) -> dict[str, float]:
+    """`mesh_quality` on the host in NumPy, from the mesh's arrays: the same formulas
+    (angles by $\\operatorname{atan2}(|u\\times v|, u\\cdot v)$, $2r/R = 16|\\tau|^2 /
+    ((a+b+c)\\,abc)$, the inverted count of `count_inverted`), equal to it to rounding.
+
+    Why: a report after a run (`diffmesh run`'s `metrics.json`) needs one evaluation,
+    where `mesh_quality` compiles a program (0.3 s at 2,000 vertices, cold)."""
+    p = np.asarray(points, dtype=np.float64)
+    t = np.asarray(triangles)
+    t = t[~is_padding(t)]
+    ang = host_angles(p, t)
+    c = p[t]  # (T, 3, 2)
+    ell = np.linalg.norm(np.roll(c, -2, axis=1) - np.roll(c, -1, axis=1), axis=-1)
+    det, perm = _host_orient(c)
+    area = 0.5 * det
+    rr = 16.0 * area * area / (ell.sum(axis=1) * ell.prod(axis=1))
+    empty = t.shape[0] == 0
+    return {
+        "min_angle_deg": float("inf") if empty else float(ang.min()),
+        "max_angle_deg": float("-inf") if empty else float(ang.max()),
+        "mean_radius_ratio": float("nan") if empty else float(rr.mean()),
+        "min_radius_ratio": float("inf") if empty else float(rr.min()),
+        "n_inverted": int(np.sum(det <= rtol * perm)),
+    }
+
+
+def _host_orient(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`orient2d` of triangles given by their corners `(T, 3, 2)`, in NumPy."""
+    acx, acy = c[:, 0, 0] - c[:, 2, 0], c[:, 0, 1] - c[:, 2, 1]
+    bcx, bcy = c[:, 1, 0] - c[:, 2, 0], c[:, 1, 1] - c[:, 2, 1]
+    p1, p2 = acx * bcy, acy * bcx
+    return p1 - p2, np.abs(p1) + np.abs(p2)
+
+
+def host_count_inverted(points, triangles, *, rtol: float = 1e-12) -> int:
+    """`count_inverted` on the host in NumPy (float64, padding rows left out): for the
+    host checks of a concrete mesh, which would otherwise compile a program."""
+    t = np.asarray(triangles)
+    t = t[~is_padding(t)]
+    det, perm = _host_orient(np.asarray(points, dtype=np.float64)[t])
+    return int(np.sum(det <= rtol * perm))
+
+
 def host_angles(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
     """The angles of the triangles `tri` in degrees, `(n_triangles, 3)`, on the host in
     NumPy (the angle at corner k in column k): for host-side reports and figures, which

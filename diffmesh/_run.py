@@ -20,7 +20,8 @@ from ._checkpoint import CHECKPOINT_NAME, checkpoints
 from ._config import build_convex, build_density, build_domain, solver_options
 from ._generate import coarse_start, generate_mesh
 from ._initial import initial_mesh
-from ._metrics import mesh_quality
+from ._mesh import host_array
+from ._metrics import host_mesh_quality
 from ._options import SolverOptions
 from ._solution import HISTORY_KEYS, Result, Solution
 from ._solve import (
@@ -291,7 +292,7 @@ def _run_experiment(cfg, output_dir, progress, stop):
     if initial_png is None and cfg.output.figures and not interrupted:
         initial_png = _initial_png(mesh)  # no compilation started it
     h = sol.history
-    quality = mesh_quality(sol.mesh)
+    quality = host_mesh_quality(host_array(sol.mesh.points), host_array(sol.mesh.triangles))
     # its time is in `wall_time_s`; the record is what it did (the same after a resume)
     improved = next(
         (
@@ -348,8 +349,7 @@ def _run_experiment(cfg, output_dir, progress, stop):
 def _initial_png(mesh) -> bytes:
     from ._plot import mesh_png
 
-    # `mesh_quality` here also compiles its program for the final mesh (same shapes)
-    before = mesh_quality(mesh)
+    before = host_mesh_quality(host_array(mesh.points), host_array(mesh.triangles))
     title = f"initial mesh: {mesh.n_points} vertices, min angle {before['min_angle_deg']:.1f}°"
     return mesh_png(mesh.points, mesh.triangles, title)
 

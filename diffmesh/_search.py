@@ -13,7 +13,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._boundary import collapse_floor, feasible_steps, max_feasible_step
+from ._boundary import collapse_floor, feasible_steps
 from ._dtype import rounding_floor
 
 
@@ -41,16 +41,19 @@ def hold_blocking(
     """
     n = p.shape[0]
 
-    def step_of(dw):
-        return safety * feasible_steps(p, tri, dw, floor)
-
+    # Each round tests the current step first, so `feasible_steps` appears once in the
+    # compiled program (it was three times: before the loop, in it, and for the returned
+    # limit, the minimum of the last round's test); the rounds and their arithmetic are
+    # unchanged, and so are the results, bit for bit.
     def cond(c):
-        it, _, _, a = c
-        return (it < max_rounds) & jnp.any(a < fraction)
+        return c[-1]
 
     def body(c):
-        it, scale, _, a = c
+        it, scale, dw, _, _ = c
+        steps = feasible_steps(p, tri, dw, floor)
+        a = safety * steps
         blocks = a < fraction
+        go = (it < max_rounds) & jnp.any(blocks)
         # a triangle slowed by c alone blocks at a / c: c = a / (2 fraction); zero
         # (held) once the rounds of slowing are spent. Rows of triangles that do not
         # block point at index n and are dropped.
@@ -59,13 +62,20 @@ def hold_blocking(
         per_vertex = (
             jnp.ones(n, dtype=p.dtype).at[hit.reshape(-1)].min(jnp.repeat(factor, 3), mode="drop")
         )
-        scale = scale * per_vertex
-        dw = scale[:, None] * d
-        return it + 1, scale, dw, step_of(dw)  # the steps the next test reads
+        slowed = scale * per_vertex
+        scale = jnp.where(go, slowed, scale)
+        dw = jnp.where(go, slowed[:, None] * d, dw)
+        return it + go.astype(jnp.int32), scale, dw, steps, go
 
-    init = (0, jnp.ones(n, dtype=p.dtype), d, step_of(d))
-    _, _, d, _ = jax.lax.while_loop(cond, body, init)
-    return d, max_feasible_step(p, tri, d, floor)
+    init = (
+        jnp.int32(0),
+        jnp.ones(n, dtype=p.dtype),
+        d,
+        jnp.zeros(tri.shape[0], dtype=p.dtype),
+        jnp.asarray(True),
+    )
+    _, _, d, steps, _ = jax.lax.while_loop(cond, body, init)
+    return d, jnp.min(steps)  # `max_feasible_step` of the returned step
 
 
 class StepResult(eqx.Module):

@@ -32,20 +32,22 @@ import numpy as np
 
 from . import _checkpoint
 from ._angles import improve_angles
-from ._boundary import collapse_floor, local_spacing, trace_targets
+from ._boundary import collapse_floor, host_trace_targets, local_spacing, trace_targets
 from ._checkpoint import checkpoints
 from ._density import Uniform
 from ._domain import Polygon
 from ._dtype import rounding_floor
 from ._energy._base import AbstractEnergy, CVTEnergy, ODTEnergy
+from ._energy._odt import _uses_closed_form
 from ._fast import loop_metrics
 from ._flip import DEFAULT_RTOL, default_capacity
 from ._free import check_free_sites, free_site_mesh, has_ghosts, is_free_site_start
 from ._functions import SquaredNorm
-from ._host_lloyd import host_cvt_evaluation, host_lloyd, retriangulated
+from ._host_lloyd import host_cvt_evaluation, host_lloyd, host_odt_evaluation, retriangulated
 from ._mesh import (
     Mesh,
     VertexKind,
+    device_array,
     host_array,
     is_padding,
     restore_order,
@@ -136,9 +138,10 @@ class Optimizer(eqx.Module):
     def energy(self) -> AbstractEnergy:
         return self.problem.energy
 
-    def init(self, mesh: Mesh, raw=None) -> LoopState:
+    def init(self, mesh: Mesh, raw=None, targets=None) -> LoopState:
         """The loop carry for a mesh (energy, method state, history buffers); `raw`: the
-        energy's `value_grad_update` at the mesh when already known (`Problem.evaluate`)."""
+        energy's `value_grad_update` at the mesh when already known (`Problem.evaluate`),
+        `targets`: the trace targets when already known (`trace_targets`)."""
         dtype = mesh.points.dtype
         evaluation = self.problem.evaluate(mesh, with_update=self.method.needs_update, raw=raw)
         e, g, _ = evaluation
@@ -154,9 +157,12 @@ class Optimizer(eqx.Module):
             0,
             dict(energy=e, grad_norm=jnp.max(jnp.abs(g)), min_angle_deg=ang, n_inverted=n_inv),
         )
-        targets = None
-        if self.problem.trace:
+        if not self.problem.trace:
+            targets = None
+        elif targets is None:
             targets = trace_targets(mesh, self.problem.energy.rho)
+        else:
+            targets = targets.astype(dtype)
         return LoopState(
             mesh=mesh,
             method_state=self.method.init(self.problem, mesh, evaluation),
@@ -292,38 +298,75 @@ class Optimizer(eqx.Module):
 
 
 @persistent_jit
-def _jit_init(opt, mesh, raw=None):
-    return opt.init(mesh, raw)
+def _jit_init(opt, mesh, raw=None, targets=None):
+    return opt.init(mesh, raw, targets)
 
 
 def _host_evaluation(opt: Optimizer, mesh: Mesh):
-    """The start's evaluation for `Optimizer.init`, computed on the host
-    (`host_cvt_evaluation`: the CVT fan with uniform $\\rho$ on a convex domain, float64,
-    one device), else `None` (`init` evaluates in its program).
+    """The start's evaluation for `Optimizer.init`, computed on the host, else `None`
+    (`init` evaluates in its program): for the CVT fan with uniform $\\rho$ on a convex
+    domain (`host_cvt_evaluation`) and for the closed-form ODT energy with a fixed
+    boundary (`host_odt_evaluation`: $u = \\|x\\|^2$, uniform $\\rho$, the fused kernel the
+    loop evaluates); float64, one device.
 
-    Why: the evaluation was most of `init`'s compilation (measured at 1e4: 2.4-3.2 s of
-    compile with it, 0.7-0.8 s without), a second compiled copy of what the loop
-    compiles anyway; on the host it costs one NumPy pass."""
+    Why: the evaluation was most of `init`'s compilation, a second compiled copy of what
+    the loop compiles anyway (measured: CVT at 1e4, 2.4-3.2 s of compile with it, 0.7-0.8 s
+    without; ODT at 2,000 vertices, the default job, 1.7 s without the host evaluation);
+    on the host it costs one NumPy pass."""
     energy, problem = opt.energy, opt.problem
-    simple = (
-        isinstance(energy, CVTEnergy)
-        and energy.algorithm == "fan"
-        and energy.edges is not None
-        and isinstance(energy.rho, Uniform)
-        and problem.fast
+    common = (
+        problem.fast
         and problem.confine is None
         and mesh.points.dtype == jnp.float64
         and sharded_devices(mesh) is None  # one device: the carry keeps its placement
     )
-    if not simple:
+    cvt = (
+        isinstance(energy, CVTEnergy)
+        and energy.algorithm == "fan"
+        and energy.edges is not None
+        and isinstance(energy.rho, Uniform)
+    )
+    odt = (
+        isinstance(energy, ODTEnergy)
+        and problem.fix_boundary
+        and _uses_closed_form(energy.u, energy.rho)
+    )
+    if not (common and (cvt or odt)):
         return None
     tri = host_array(mesh.triangles)
     if is_padding(tri).any():
         return None
-    p = host_array(mesh.points)
-    e, g, c = host_cvt_evaluation(p, tri, host_array(mesh.neighbors), host_array(energy.edges))
+    p, nbr = host_array(mesh.points), host_array(mesh.neighbors)
+    if cvt:
+        e, g, c = host_cvt_evaluation(p, tri, nbr, host_array(energy.edges))
+    else:
+        e, g, c = host_odt_evaluation(p, tri, nbr)
     v = float(energy.rho.value)
-    return jnp.asarray(v * e), jnp.asarray(v * g), jnp.asarray(c)
+    return device_array(np.asarray(v * e)), device_array(v * g), device_array(c)
+
+
+def _host_targets(opt: Optimizer, mesh: Mesh):
+    """The trace targets for `Optimizer.init`, computed on the host for a uniform
+    $\\rho$ (`host_trace_targets`, float64, one device), else `None` (`init` computes them
+    in its program)."""
+    rho = opt.energy.rho
+    if not (
+        opt.problem.trace
+        and isinstance(rho, Uniform)
+        and mesh.points.dtype == jnp.float64
+        and sharded_devices(mesh) is None
+    ):
+        return None
+    weight = max(float(rho.value), 0.0) ** 0.25  # `trace_targets`' exponent
+    return device_array(
+        host_trace_targets(
+            host_array(mesh.points),
+            host_array(mesh.segments),
+            host_array(mesh.vertex_kind),
+            host_array(mesh.vertex_segment),
+            weight,
+        )
+    )
 
 
 @persistent_jit
@@ -1038,7 +1081,8 @@ def drive(
         on_compile()
     t0 = time.perf_counter()
     if carry is None:
-        carry = jax.block_until_ready(_jit_init(opt, mesh, _host_evaluation(opt, mesh)))
+        computed = _host_evaluation(opt, mesh), _host_targets(opt, mesh)
+        carry = jax.block_until_ready(_jit_init(opt, mesh, *computed))
     else:
         # a resumed carry: chunks end at multiples of `chunk` again
         first = min((int(carry.k) // chunk + 1) * chunk, max_steps)

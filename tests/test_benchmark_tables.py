@@ -57,6 +57,7 @@ RENDERED = {
     "locate": lambda: _module("bench_locate").table(_load("locate.json")),
     "implicit": lambda: _module("bench_implicit").table(_load("implicit.json")),
     "test-suite": lambda: _module("bench_test_suite").table(_load("test_suite.json")),
+    "default_job": lambda: _module("bench_default_job").table(_load("default_job.json")),
 }
 NOT_BACKED = "Not backed by a results file"
 

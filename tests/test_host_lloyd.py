@@ -203,10 +203,100 @@ def test_host_start_evaluation_is_the_fan_evaluation():
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-15)
     # other energies, densities and domains: the compiled init evaluates
     for energy, kw, mesh in (
-        ("odt", {}, well),
+        ("odt", dict(fix_boundary=False), well),
+        ("odt", dict(rho=dm.TanhFront()), well),
         ("cvt", dict(rho=dm.TanhFront()), well),
         ("cvt", {}, dm.initial_mesh(dm.l_shape(), 300, seed=2)),
     ):
         dom = sq if mesh is well else dm.l_shape()
         o = _solve.make_optimizer(mesh, energy, None, domain=dom, max_steps=2, **kw)
         assert _solve._host_evaluation(o, mesh) is None
+
+
+def test_host_start_evaluation_is_the_closed_form_odt_evaluation():
+    # the ODT start on the host (`host_odt_evaluation`, the fixed-boundary closed form):
+    # its energy is the ODT energy, its gradient at interior vertices the autodiff
+    # gradient of that energy, and its update the loop's own (`odt_closed_form_fused`),
+    # on a random start (obtuse boundary triangles take their centroid), an L-shape and a
+    # refined mesh
+    import jax
+    import jax.numpy as jnp
+
+    from diffmesh import _solve
+    from diffmesh.internal import odt_closed_form_fused
+
+    sq = dm.unit_square()
+    meshes = (
+        (dm.initial_mesh(sq, 1500, seed=8), sq),
+        (dm.initial_mesh(dm.l_shape(), 700, kind="jittered", seed=5), dm.l_shape()),
+        (refine(dm.initial_mesh(sq, 300, seed=9), sq, 1), sq),
+    )
+    for mesh, domain in meshes:
+        opt = _solve.make_optimizer(mesh, "odt", None, domain=domain, max_steps=2)
+        assert opt.problem.fix_boundary
+        e, g, u = _solve._host_evaluation(opt, mesh)
+        energy = float(opt.energy(mesh.points, mesh))
+        np.testing.assert_allclose(float(e), energy, rtol=1e-13)
+        interior = np.asarray((mesh.neighbors >= 0).all(1))
+        inner = np.ones(mesh.n_points, bool)
+        inner[np.asarray(mesh.triangles)[~interior].ravel()] = False
+        auto = jax.grad(opt.energy)(mesh.points, mesh)
+        scale = float(jnp.max(jnp.abs(auto)))
+        np.testing.assert_allclose(
+            np.asarray(g)[inner], np.asarray(auto)[inner], atol=1e-12 * scale
+        )
+        bnd = jnp.any(mesh.neighbors < 0, axis=1)
+        _, g2, u2 = odt_closed_form_fused(mesh.points, mesh.triangles, bnd)
+        np.testing.assert_allclose(np.asarray(g), np.asarray(g2), atol=1e-13 * scale)
+        np.testing.assert_allclose(np.asarray(u), np.asarray(u2), atol=1e-14)
+    a = _solve._jit_init(opt, mesh, (e, g, u))
+    b = _solve._jit_init(opt, mesh)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-15)
+
+
+def test_host_trace_targets_are_the_trace_targets():
+    # the start's trace targets on the host (`host_trace_targets`, uniform rho) against
+    # the compiled `trace_targets`, on the square, the L-shape and the disk (64 segments),
+    # for rho = 1 and rho = 3; and the whole `init` carry with them
+    import jax
+
+    from diffmesh import _solve
+    from diffmesh._boundary import host_trace_targets, trace_targets
+
+    cases = (
+        (dm.initial_mesh(dm.disk(), 600, seed=1), dm.disk()),  # every boundary vertex a corner
+        (dm.initial_mesh(dm.l_shape(), 500, kind="jittered", seed=7), dm.l_shape()),
+        (dm.initial_mesh(dm.unit_square(), 900, seed=2), dm.unit_square()),
+    )
+    for mesh, domain in cases:
+        for value in (1.0, 3.0):
+            rho = dm.Uniform(value)
+            host = host_trace_targets(
+                np.asarray(mesh.points),
+                np.asarray(mesh.segments),
+                np.asarray(mesh.vertex_kind),
+                np.asarray(mesh.vertex_segment),
+                value**0.25,
+            )
+            ref = np.asarray(trace_targets(mesh, rho))
+            np.testing.assert_allclose(host, ref, rtol=0, atol=1e-14)
+            sliding = np.asarray(mesh.vertex_kind) == dm.VertexKind.SLIDING
+            if domain is not cases[0][1]:
+                assert sliding.any()
+            assert not sliding.any() or not np.array_equal(
+                host[sliding], np.asarray(mesh.points)[sliding]
+            )
+    opt = _solve.make_optimizer(mesh, "odt", None, domain=domain, max_steps=2)
+    assert opt.problem.trace
+    targets = _solve._host_targets(opt, mesh)
+    assert targets is not None
+    a = _solve._jit_init(opt, mesh, None, targets)
+    b = _solve._jit_init(opt, mesh)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-14)
+    # a graded density: the compiled init computes them
+    graded = _solve.make_optimizer(
+        mesh, "odt", None, domain=domain, max_steps=2, rho=dm.TanhFront()
+    )
+    assert _solve._host_targets(graded, mesh) is None

@@ -223,3 +223,26 @@ def test_metrics_are_jittable():
     assert int(jitted[3]) == int(eager[3]) == 0  # the inverted count, exactly
     q = dm.mesh_quality(mesh)
     assert q["n_inverted"] == 0 and 0 < q["min_angle_deg"] < 60 < q["max_angle_deg"]
+
+
+def test_host_mesh_quality_is_mesh_quality():
+    # the CLI's report on the host (`host_mesh_quality`) against the compiled one, on a
+    # random mesh, a padded one (padding rows left out) and one with a triangle turned
+    # over (counted by both)
+    from diffmesh._mesh import pad_mesh
+    from diffmesh._metrics import host_mesh_quality
+
+    mesh = dm.initial_mesh(dm.l_shape(), 400, seed=3)
+    padded = pad_mesh(mesh, 7)
+    assert padded.n_triangles > mesh.n_triangles
+    tri = np.asarray(mesh.triangles).copy()
+    tri[5] = tri[5, ::-1]
+    turned = mesh.replace(triangles=jnp.asarray(tri))
+    for m in (mesh, padded, turned):
+        host = host_mesh_quality(np.asarray(m.points), np.asarray(m.triangles))
+        ref = dm.mesh_quality(m)
+        assert host.keys() == ref.keys()
+        assert host["n_inverted"] == ref["n_inverted"]
+        for k in ("min_angle_deg", "max_angle_deg", "mean_radius_ratio", "min_radius_ratio"):
+            assert host[k] == pytest.approx(ref[k], rel=1e-12, abs=1e-12), k
+    assert host_mesh_quality(np.asarray(turned.points), tri)["n_inverted"] == 1

@@ -29,7 +29,7 @@ from .._functions import (
 )
 from .._geometry import signed_areas
 from .._mesh import Mesh, VertexKind, host_array, is_padding
-from .._metrics import count_inverted
+from .._metrics import host_count_inverted
 from .._quadrature import quadrature_points
 from .._validate import _deprecated, _quad_degree
 from .._voronoi import (
@@ -207,11 +207,16 @@ class AbstractEnergy(eqx.Module):
         """
         if _traced(mesh):
             return
-        n_bad = int(count_inverted(mesh))
+        # on the host: each compiled check was a program of its own to compile
+        points = host_array(mesh.points)
+        n_bad = host_count_inverted(points, host_array(mesh.triangles))
         if n_bad:
             raise ValueError(f"`mesh` has {n_bad} inverted or degenerate triangles.")
-        x = _check_points(mesh.points, mesh.triangles, max(self.quad_degree, 1))
-        pts = np.concatenate([host_array(mesh.points), host_array(x).reshape(-1, 2)])
+        if isinstance(self.rho, Uniform):
+            pts = points  # one value everywhere: the quadrature points add nothing
+        else:
+            x = _check_points(mesh.points, mesh.triangles, max(self.quad_degree, 1))
+            pts = np.concatenate([points, host_array(x).reshape(-1, 2)])
         check_density(self.rho, pts, "rho")
         self.check(mesh)
 
