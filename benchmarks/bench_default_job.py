@@ -82,7 +82,7 @@ def variants(alt_site: str | None) -> dict[str, dict]:
 def _version_in(site: str) -> str:
     """The ml_dtypes version a folder on `PYTHONPATH` would give (its dist-info)."""
     found = sorted(Path(site).glob("ml_dtypes-*.dist-info"))
-    return found[0].name.split("-")[1] if found else "(unknown version)"
+    return found[0].name[len("ml_dtypes-") : -len(".dist-info")] if found else "(unknown)"
 
 
 def measure(n_cold: int, n_warm: int, alt_site: str | None) -> list[dict]:

@@ -14,6 +14,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._dtype import for_predicates
+from ._figures import host_angles
 from ._functions import QuadraticForm, SquaredNorm
 from ._geometry import circumcenters, cross2, orient2d, signed_areas, triangle_corners
 from ._mesh import Mesh, is_padding
@@ -292,19 +293,6 @@ def host_count_inverted(points, triangles, *, rtol: float = 1e-12) -> int:
     t = t[~is_padding(t)]
     det, perm = _host_orient(np.asarray(points, dtype=np.float64)[t])
     return int(np.sum(det <= rtol * perm))
-
-
-def host_angles(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """The angles of the triangles `tri` in degrees, `(n_triangles, 3)`, on the host in
-    NumPy (the angle at corner k in column k): for host-side reports and figures, which
-    would otherwise compile a program for one evaluation."""
-    p = np.asarray(points, dtype=np.float64)[tri]
-    ang = []
-    for k in range(3):
-        u, w = p[:, (k + 1) % 3] - p[:, k], p[:, (k + 2) % 3] - p[:, k]
-        cross = u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]
-        ang.append(np.arctan2(np.abs(cross), (u * w).sum(1)))
-    return np.degrees(np.stack(ang, 1))
 
 
 def host_min_angle(points: np.ndarray, tri: np.ndarray) -> float:

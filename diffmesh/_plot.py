@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import io as _io
 import os
 from pathlib import Path
 
 import numpy as np
 
-from ._geometry import is_padding
-from ._metrics import host_angles
+from ._figures import FIGSIZE as _FIGSIZE, draw as _draw, mesh_png as mesh_png
 from .io import atomic_path
 
 
@@ -51,36 +49,3 @@ def plot_mesh(mesh, path=None, *, title: str | None = None, color_by: str = "min
     if path is not None:
         save_figure(fig, path)
     return fig
-
-
-def mesh_png(points, triangles, title: str | None = None, dpi: int = 150) -> bytes:
-    """The PNG `plot_mesh` writes, as bytes, drawn on a bare `Figure` without pyplot.
-
-    Safe in a worker thread (no pyplot state), so `run_experiment` draws the initial
-    mesh while the optimisation loop compiles; the host arrays are all it reads.
-    """
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=_FIGSIZE)
-    _draw(fig, fig.add_subplot(), np.asarray(points), np.asarray(triangles), title, "min_angle")
-    buf = _io.BytesIO()
-    fig.savefig(buf, dpi=dpi, bbox_inches="tight", format="png")
-    return buf.getvalue()
-
-
-_FIGSIZE = (6, 6)
-
-
-def _draw(fig, ax, p, t, title, color_by):
-    t = t[~is_padding(t)]
-    if color_by == "min_angle":
-        a = host_angles(p, t).min(axis=1)  # NumPy: nothing to compile for a figure
-        pc = ax.tripcolor(p[:, 0], p[:, 1], t, facecolors=a, cmap="viridis", vmin=0, vmax=60)
-        fig.colorbar(pc, ax=ax, shrink=0.8, label="smallest angle of the triangle (degrees)")
-    lw = max(0.05, min(0.6, 30.0 / np.sqrt(len(t))))
-    ax.triplot(p[:, 0], p[:, 1], t, color="k", lw=lw)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
-    if title:
-        ax.set_title(title)

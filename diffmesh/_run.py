@@ -2,20 +2,26 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import datetime
 import io as _io
 import json
 import os
+import pickle
+import queue
+import subprocess
+import sys
+import threading
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
+from . import _figures
 from ._checkpoint import CHECKPOINT_NAME, checkpoints
 from ._config import build_convex, build_density, build_domain, solver_options
 from ._generate import coarse_start, generate_mesh
@@ -257,40 +263,38 @@ def _run_experiment(cfg, output_dir, progress, stop):
         )
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    # the figures are drawn in a process of their own (`_FigureProcess`), started first:
+    # it imports matplotlib while this one builds the start, and draws the initial mesh
+    # while the warm start runs; the PNGs are written at the end, if the run finished
+    figures = _FigureProcess() if cfg.output.figures else None
+    try:
+        return _run_and_write(cfg, out, every, resume, progress, stop, figures)
+    finally:
+        if figures is not None:
+            figures.close()
+
+
+def _run_and_write(cfg, out, every, resume, progress, stop, figures):
     mesh, kwargs = build_start(cfg)
     write_mesh(out / "initial.vtu", mesh)
+    if figures is not None:
+        figures.draw("initial.png", mesh, _initial_title(mesh))
     s = cfg.solver
-    # the initial figure is drawn on a worker thread while the loop compiles (XLA holds
-    # no GIL while it compiles), started then, not before the warm start (a host Lloyd
-    # holds the GIL: measured 0.5 s slower at 2,000 vertices); it is written at the end,
-    # and only if the run finished
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        figure = []
-
-        def draw():
-            if cfg.output.figures and not figure:
-                figure.append(pool.submit(_initial_png, mesh))
-
-        if cfg.mesh.kind == "multilevel":
-            draw()  # the levels compile at once (the coarse one on the host is short)
-            sol, interrupted = _generate(cfg, kwargs, stop)
-        else:
-            sol, interrupted = optimize(
-                mesh,
-                s.energy,
-                s.method,
-                **kwargs,
-                chunk=int(s.chunk),
-                progress=progress,
-                stop=stop,
-                checkpoint_every=every,
-                checkpoint_dir=out if every is not None else None,
-                resume=out / CHECKPOINT_NAME if resume else False,
-                on_compile=draw,
-            )
-        initial_png = figure[0].result() if figure else None
-    if initial_png is None and cfg.output.figures and not interrupted:
-        initial_png = _initial_png(mesh)  # no compilation started it
+    if cfg.mesh.kind == "multilevel":
+        sol, interrupted = _generate(cfg, kwargs, stop)
+    else:
+        sol, interrupted = optimize(
+            mesh,
+            s.energy,
+            s.method,
+            **kwargs,
+            chunk=int(s.chunk),
+            progress=progress,
+            stop=stop,
+            checkpoint_every=every,
+            checkpoint_dir=out if every is not None else None,
+            resume=out / CHECKPOINT_NAME if resume else False,
+        )
     h = sol.history
     quality = host_mesh_quality(host_array(sol.mesh.points), host_array(sol.mesh.triangles))
     # its time is in `wall_time_s`; the record is what it did (the same after a resume)
@@ -334,24 +338,110 @@ def _run_experiment(cfg, output_dir, progress, stop):
         metrics["angle_target"] = dict(sol.quality)
     write_mesh(out / "mesh.vtu", sol.mesh)
     write_text_atomic(out / "history.csv", history_csv(h))
-    if initial_png is not None and not interrupted:  # an interrupted run stops quickly
-        from ._plot import mesh_png
-
+    if figures is not None and not interrupted:  # an interrupted run stops quickly
         label = f"{s.energy.upper()} {metrics['method']}"
         title = f"{label} after {sol.n_steps} iterations: min angle {quality['min_angle_deg']:.1f}°"
-        write_bytes_atomic(out / "initial.png", initial_png)
-        write_bytes_atomic(out / "mesh.png", mesh_png(sol.mesh.points, sol.mesh.triangles, title))
+        figures.draw("mesh.png", sol.mesh, title)
+        for name, png in figures.collect().items():
+            write_bytes_atomic(out / name, png)
     # last: a folder with metrics.json is a run that ended (finished or interrupted)
     write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     return metrics, out
 
 
-def _initial_png(mesh) -> bytes:
-    from ._plot import mesh_png
-
+def _initial_title(mesh) -> str:
     before = host_mesh_quality(host_array(mesh.points), host_array(mesh.triangles))
-    title = f"initial mesh: {mesh.n_points} vertices, min angle {before['min_angle_deg']:.1f}°"
-    return mesh_png(mesh.points, mesh.triangles, title)
+    return f"initial mesh: {mesh.n_points} vertices, min angle {before['min_angle_deg']:.1f}°"
+
+
+class _FigureProcess:
+    """The run's figures, drawn by `_figures.py` run as a program (NumPy and
+    matplotlib, no JAX: see there why a process). `draw` hands a mesh over as soon as it
+    is known (a writer thread sends it: the pipe takes 64 KiB at a time, and the
+    process reads only between figures); `collect` waits for the PNGs, in the order
+    sent. A figure the process could not draw (it failed to start, died, timed out or
+    answered with an error) is drawn here instead, so the run's files are the same
+    either way."""
+
+    TIMEOUT_S = 300.0
+
+    def __init__(self):
+        self.requests: list[dict] = []
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        try:
+            self.proc = subprocess.Popen(
+                # -P: the script's folder (this package, with its `io.py`) is not put
+                # first on the module path
+                [sys.executable, "-P", _figures.__file__],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.DEVNULL,
+            )
+        except OSError:
+            self.proc = None
+            return
+        self.writer = threading.Thread(target=self._send, name="diffmesh-figures", daemon=True)
+        self.writer.start()
+
+    def _send(self) -> None:
+        stdin = self.proc.stdin
+        try:
+            while (request := self.queue.get()) is not None:
+                pickle.dump(request, stdin, protocol=pickle.HIGHEST_PROTOCOL)
+                stdin.flush()
+        except (OSError, ValueError):  # it died: `collect` draws what is missing
+            pass
+        finally:
+            with contextlib.suppress(OSError, ValueError):
+                stdin.close()
+
+    def draw(self, name: str, mesh, title: str) -> None:
+        request = dict(
+            name=name,
+            points=host_array(mesh.points),
+            triangles=host_array(mesh.triangles),
+            title=title,
+        )
+        self.requests.append(request)
+        if self.proc is not None:
+            self.queue.put(request)
+
+    def collect(self) -> dict[str, bytes]:
+        got = {}
+        if self.proc is not None:
+            self.queue.put(None)  # the last request: the process ends after answering
+            out = []
+            reader = threading.Thread(target=lambda: out.append(self.proc.stdout.read()))
+            reader.start()
+            reader.join(self.TIMEOUT_S)
+            if reader.is_alive():
+                self.close()
+                reader.join()
+            stream = _io.BytesIO(out[0] if out else b"")
+            while True:
+                try:
+                    name, png, error = pickle.load(stream)
+                except Exception:  # the end, or what a dying process left
+                    break
+                if error is None:
+                    got[name] = png
+        return {
+            r["name"]: got.get(r["name"])
+            or _figures.mesh_png(r["points"], r["triangles"], r["title"])
+            for r in self.requests
+        }
+
+    def close(self) -> None:
+        """End the process (killed if still drawing: an interrupted or failed run) and
+        release its pipes."""
+        if self.proc is None:
+            return
+        self.queue.put(None)
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait()
+        self.writer.join()  # it closes the process's stdin
+        self.proc.stdout.close()
 
 
 def _generate(cfg, kwargs, stop):

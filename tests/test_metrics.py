@@ -246,3 +246,46 @@ def test_host_mesh_quality_is_mesh_quality():
         for k in ("min_angle_deg", "max_angle_deg", "mean_radius_ratio", "min_radius_ratio"):
             assert host[k] == pytest.approx(ref[k], rel=1e-12, abs=1e-12), k
     assert host_mesh_quality(np.asarray(turned.points), tri)["n_inverted"] == 1
+
+
+def test_the_figure_process_draws_what_mesh_png_draws():
+    # `diffmesh run` draws its figures in a process of its own (`_figures.py` as a
+    # program, `_run._FigureProcess`): the PNGs it answers are `mesh_png`'s bytes, in
+    # the order asked; one it cannot give (here: the process killed before it answered)
+    # is drawn in this process instead; and the program imports no JAX
+    import subprocess
+    import sys
+
+    from diffmesh import _figures
+    from diffmesh._run import _FigureProcess
+
+    a = dm.initial_mesh(dm.unit_square(), 120, seed=1)
+    b = dm.initial_mesh(dm.l_shape(), 90, seed=2)
+    want = {
+        "a.png": _figures.mesh_png(np.asarray(a.points), np.asarray(a.triangles), "first"),
+        "b.png": _figures.mesh_png(np.asarray(b.points), np.asarray(b.triangles), "second"),
+    }
+    figures = _FigureProcess()
+    try:
+        figures.draw("a.png", a, "first")
+        figures.draw("b.png", b, "second")
+        got = figures.collect()
+    finally:
+        figures.close()
+    assert list(got) == ["a.png", "b.png"] and got == want
+    dead = _FigureProcess()
+    try:
+        dead.proc.kill()
+        dead.proc.wait()
+        dead.draw("a.png", a, "first")
+        assert dead.collect() == {"a.png": want["a.png"]}
+    finally:
+        dead.close()
+    check = "import runpy, sys; runpy.run_path(sys.argv[1]); print(sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'diffmesh')))"
+    out = subprocess.run(
+        [sys.executable, "-P", "-c", check, _figures.__file__],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert out.stdout.strip() == "[]"
