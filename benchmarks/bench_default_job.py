@@ -11,7 +11,10 @@ Variants, alternated run by run so that they share the machine's load:
   command did before the trace cache);
 - `ml_dtypes DIR` (with `--alt-site DIR`): the default with DIR first on `PYTHONPATH`,
   for instance a folder holding ml_dtypes 0.7.0, whose import takes 0.7-0.8 s
-  (pyproject.toml pins `ml_dtypes<0.7`).
+  (pyproject.toml pins `ml_dtypes<0.7`);
+- `--extra "LABEL=PATHS"` (repeatable): `python -m diffmesh` with PATHS first on
+  `PYTHONPATH`, for instance a worktree of an older commit and the ml_dtypes folder: the
+  code before a change, measured in the same run.
 
 Each run's `metrics.json` is read back: the final energy and smallest angle of every run
 are recorded, so that a faster variant is seen to give the same mesh.
@@ -68,14 +71,30 @@ def one_run(cmd: list[str], env: dict, out: Path) -> dict:
     return row
 
 
-def variants(alt_site: str | None) -> dict[str, dict]:
+def variants(alt_site: str | None, extra=()) -> dict[str, tuple[list[str], dict]]:
+    """`{label: (command, environment)}`."""
     base = dict(os.environ)
     for k in ("DIFFMESH_JAX_CACHE", "DIFFMESH_TRACE_CACHE", "JAX_COMPILATION_CACHE_DIR"):
         base.pop(k, None)
-    out = {"default": base, "no trace cache": dict(base, DIFFMESH_TRACE_CACHE="off")}
+    cmd = command()
+    out = {
+        "default": (cmd, base),
+        "no trace cache": (cmd, dict(base, DIFFMESH_TRACE_CACHE="off")),
+    }
+
+    def first_on_path(paths):
+        return dict(
+            base, PYTHONPATH=os.pathsep.join([paths, base.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+        )
+
     if alt_site:
-        path = os.pathsep.join([alt_site, base.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-        out[f"ml_dtypes {_version_in(alt_site)} first on PYTHONPATH"] = dict(base, PYTHONPATH=path)
+        out[f"ml_dtypes {_version_in(alt_site)} first on PYTHONPATH"] = (
+            cmd,
+            first_on_path(alt_site),
+        )
+    for item in extra:
+        label, paths = item.split("=", 1)
+        out[label] = ([sys.executable, "-m", "diffmesh"], first_on_path(paths))
     return out
 
 
@@ -85,25 +104,24 @@ def _version_in(site: str) -> str:
     return found[0].name[len("ml_dtypes-") : -len(".dist-info")] if found else "(unknown)"
 
 
-def measure(n_cold: int, n_warm: int, alt_site: str | None) -> list[dict]:
-    cmd = command()
-    envs = variants(alt_site)
+def measure(n_cold: int, n_warm: int, alt_site: str | None, extra=()) -> list[dict]:
+    envs = variants(alt_site, extra)
     runs = {(name, mode): [] for name in envs for mode in ("cold", "warm")}
     with tempfile.TemporaryDirectory(prefix="bench-default-job-") as tmp:
         tmp = Path(tmp)
         # cold: every run with its own empty cache folder, the variants alternating
         for i in range(n_cold):
-            for name, env in envs.items():
+            for name, (cmd, env) in envs.items():
                 cache = tmp / f"cold-{i}-{len(runs[(name, 'cold')])}-{abs(hash(name))}"
                 e = dict(env, DIFFMESH_JAX_CACHE=str(cache))
                 runs[(name, "cold")].append(one_run(cmd, e, tmp / "out"))
                 shutil.rmtree(cache, ignore_errors=True)
         # warm: one folder per variant, filled by one run first (not counted)
         folders = {name: tmp / f"warm-{abs(hash(name))}" for name in envs}
-        for name, env in envs.items():
+        for name, (cmd, env) in envs.items():
             one_run(cmd, dict(env, DIFFMESH_JAX_CACHE=str(folders[name])), tmp / "out")
         for _ in range(n_warm):
-            for name, env in envs.items():
+            for name, (cmd, env) in envs.items():
                 e = dict(env, DIFFMESH_JAX_CACHE=str(folders[name]))
                 runs[(name, "warm")].append(one_run(cmd, e, tmp / "out"))
     rows = []
@@ -142,8 +160,12 @@ def table(doc: dict) -> str:
     lines = [
         f"Measured {meta['date']} on {meta['machine']} ({meta['cpus']} CPUs), commit "
         f"`{meta['commit']}`, with `python benchmarks/bench_default_job.py --cold "
-        f"{meta['cold']} --warm {meta['warm']}`; one process per run, wall time from "
-        "start to exit; median (min-max) of the runs.",
+        f"{meta['cold']} --warm {meta['warm']}"
+        + (" --alt-site DIR" if meta.get("alt_site") else "")
+        + "".join(f' --extra "{e.split("=", 1)[0]}=..."' for e in meta.get("extra") or ())
+        + "`; one process per run, wall time from start to exit; median (min-max) of the "
+        "runs. The `--extra` rows run `python -m diffmesh run` with their folders first on "
+        "`PYTHONPATH`.",
         "",
         "| variant | cold (empty cache) | warm | final energy (all runs) | min angle |",
         "|---|---|---|---|---|",
@@ -179,6 +201,7 @@ def main() -> None:
     ap.add_argument("--cold", type=int, default=3, help="cold runs per variant")
     ap.add_argument("--warm", type=int, default=8, help="warm runs per variant")
     ap.add_argument("--alt-site", help="a folder put first on PYTHONPATH for a third variant")
+    ap.add_argument("--extra", action="append", default=[], help="LABEL=PATHS: another variant")
     ap.add_argument("--readme", action="store_true", help="write the README table too")
     ap.add_argument("--table", action="store_true", help="only re-render the README table")
     args = ap.parse_args()
@@ -190,7 +213,7 @@ def main() -> None:
     if args.table:
         replace_section("default_job", table(json.loads(RESULTS.read_text())))
         return
-    rows = measure(args.cold, args.warm, args.alt_site)
+    rows = measure(args.cold, args.warm, args.alt_site, args.extra)
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
     ).stdout.strip()
@@ -204,6 +227,7 @@ def main() -> None:
         cold=args.cold,
         warm=args.warm,
         alt_site=args.alt_site,
+        extra=args.extra,
         versions=_versions(),
     )
     doc = dict(meta=meta, rows=rows)
