@@ -120,7 +120,9 @@ def _stable(x) -> str:
     raise _Unstable(type(x).__qualname__)
 
 
-_VERSIONED = ("diffmesh", "jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy")
+_VERSIONED = {"diffmesh", "jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy"}
+"""The packages whose code the key covers: this one by its source digest, the others by
+their versions (`_environment`)."""
 
 
 def _named(fn) -> str:
@@ -139,8 +141,13 @@ def _named(fn) -> str:
 
 
 def _qualified(cls: type) -> str:
+    """A class by its import path, when its code is in the key: a builtin, or a class of
+    this package or of a dependency whose version is in the key. A class of the user's
+    own (a density subclass in a script) could change between two runs with the same
+    name, so its calls are not cached."""
     name = f"{cls.__module__}.{cls.__qualname__}"
-    if "<locals>" in name:  # a class made in a function: two of them share the name
+    top = cls.__module__.split(".")[0]
+    if "<locals>" in name or (top != "builtins" and top not in _VERSIONED):
         raise _Unstable(name)
     return name
 

@@ -22,7 +22,10 @@ from diffmesh._trace_cache import persistent_jit
 
 
 @pytest.fixture
-def cache(tmp_path):
+def cache(tmp_path, monkeypatch):
+    # this module's classes count as code the key covers (its source is not in the
+    # digest: these tests never change it between two calls)
+    monkeypatch.setattr(tc, "_VERSIONED", tc._VERSIONED | {__name__.split(".")[0]})
     tc.clear_memory()
     tc.enable_trace_cache(tmp_path)
     try:
@@ -132,6 +135,11 @@ def test_what_cannot_be_keyed_safely_takes_the_ordinary_path(cache):
         tc._named(lambda v: v)
     with pytest.raises(tc._Unstable):
         tc._stable(object())
+    # a class of the user's own (not this package's, nor a versioned dependency's)
+    user = type("UserDensity", (), {"__module__": "my_script"})
+    with pytest.raises(tc._Unstable):
+        tc._qualified(user)
+    assert tc._qualified(dm.Uniform) == "diffmesh._density.Uniform"
 
     # under a transformation the arguments are tracers
     m = Scaled(jnp.asarray(2.0), 2)
