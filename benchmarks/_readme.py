@@ -38,3 +38,38 @@ def merged(path: str, meta: dict, rows: list, key) -> dict:
     # by size (stable: each run's order within a size stays)
     both = sorted(kept + rows, key=lambda r: r.get("n", 0))
     return dict(meta=[*metas, meta], rows=both)
+
+
+def run_meta(**extra) -> dict:
+    """What a run is measured on (date, processor, CPU count, the short commit), with
+    `extra` (the script's own arguments)."""
+    import platform
+    import subprocess
+    import time
+
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"],
+        cwd=os.path.dirname(os.path.abspath(__file__)),
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
+    return dict(
+        date=time.strftime("%Y-%m-%d"),
+        machine=platform.processor() or platform.machine(),
+        cpus=os.cpu_count(),
+        commit=commit,
+        **extra,
+    )
+
+
+def save(path, doc: dict, tag: str, table, readme: bool) -> None:
+    """Write the results `doc` to `path` (atomically), print its table, and with
+    `readme` put the table into benchmarks/README.md's section `tag`."""
+    import json
+
+    from diffmesh.io import write_text_atomic
+
+    write_text_atomic(path, json.dumps(doc, indent=1) + "\n")
+    print(table(doc))
+    if readme:
+        replace_section(tag, table(doc))

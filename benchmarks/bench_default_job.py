@@ -206,23 +206,14 @@ def main() -> None:
     ap.add_argument("--table", action="store_true", help="only re-render the README table")
     args = ap.parse_args()
     sys.path.insert(0, str(Path(__file__).parent))
-    from _readme import replace_section
-
-    from diffmesh.io import write_text_atomic
+    from _readme import replace_section, run_meta, save
 
     if args.table:
         replace_section("default_job", table(json.loads(RESULTS.read_text())))
         return
     rows = measure(args.cold, args.warm, args.alt_site, args.extra)
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
-    ).stdout.strip()
-    meta = dict(
-        date=time.strftime("%Y-%m-%d"),
-        machine=platform.processor() or platform.machine(),
-        cpus=os.cpu_count(),
+    meta = run_meta(
         python=platform.python_version(),
-        commit=commit,
         command=" ".join(command()) + " run output_dir=... -q",
         cold=args.cold,
         warm=args.warm,
@@ -230,11 +221,7 @@ def main() -> None:
         extra=args.extra,
         versions=_versions(),
     )
-    doc = dict(meta=meta, rows=rows)
-    write_text_atomic(RESULTS, json.dumps(doc, indent=1) + "\n")
-    print(table(doc))
-    if args.readme:
-        replace_section("default_job", table(doc))
+    save(RESULTS, dict(meta=meta, rows=rows), "default_job", table, args.readme)
 
 
 if __name__ == "__main__":

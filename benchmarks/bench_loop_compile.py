@@ -15,12 +15,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 
@@ -72,9 +69,7 @@ def main() -> None:
     ap.add_argument("--readme", action="store_true", help="write the README table too")
     args = ap.parse_args()
     sys.path.insert(0, str(Path(__file__).parent))
-    from _readme import replace_section
-
-    from diffmesh.io import write_text_atomic
+    from _readme import run_meta, save
 
     runs = {"default": [], "fixed": []}
     for _ in range(args.repeats):
@@ -93,21 +88,13 @@ def main() -> None:
         )
         for name, rs in runs.items()
     ]
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
-    ).stdout.strip()
-    meta = dict(
-        date=time.strftime("%Y-%m-%d"),
-        machine=platform.processor() or platform.machine(),
-        cpus=os.cpu_count(),
-        commit=commit,
-        repeats=args.repeats,
+    save(
+        RESULTS,
+        dict(meta=run_meta(repeats=args.repeats), rows=rows),
+        "loop_compile",
+        table,
+        args.readme,
     )
-    doc = dict(meta=meta, rows=rows)
-    write_text_atomic(RESULTS, json.dumps(doc, indent=1) + "\n")
-    print(table(doc))
-    if args.readme:
-        replace_section("loop_compile", table(doc))
 
 
 if __name__ == "__main__":

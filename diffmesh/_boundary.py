@@ -155,7 +155,13 @@ TRACE_SAMPLES = 257
 """Samples per segment of the trace density's cumulative integral (`trace_targets`)."""
 
 
-def trace_targets(mesh: Mesh, rho=None, *, exponent: float = 0.25) -> Float[Array, "n_points 2"]:
+TRACE_EXPONENT = 0.25
+"""$\\beta$ of `trace_targets`: the trace's linear vertex density $\\propto \\rho^{\\beta}$."""
+
+
+def trace_targets(
+    mesh: Mesh, rho=None, *, exponent: float = TRACE_EXPONENT
+) -> Float[Array, "n_points 2"]:
     """Where the 1-D model of the boundary trace puts each sliding vertex: on every
     segment, its $k$ sliding vertices (in their order along it) at the points that split
     $\\int_0^1 \\rho(a + \\tau (b - a))^{\\beta} d\\tau$ into $k + 1$ equal parts; other

@@ -19,7 +19,6 @@ from ._functions import QuadraticForm, SquaredNorm
 from ._geometry import circumcenters, cross2, orient2d, signed_areas, triangle_corners
 from ._mesh import Mesh, is_padding
 from ._quadrature import quadrature_points
-from ._trace_cache import persistent_jit
 from ._validate import _quad_degree
 
 
@@ -239,7 +238,7 @@ def mesh_quality(mesh: Mesh) -> dict[str, float]:
     return {k: int(v) if k == "n_inverted" else float(v) for k, v in q.items()}
 
 
-@persistent_jit
+@eqx.filter_jit
 def _quality(mesh):
     real = ~is_padding(mesh.triangles)
     rr = radius_ratio(mesh)

@@ -124,7 +124,6 @@ def optimize(
     checkpoint_every: int | None = None,
     checkpoint_dir=None,
     resume=False,
-    on_compile: Callable[[], None] | None = None,
 ) -> tuple[Solution, bool]:
     """`diffmesh.optimize` with the CLI's progress events and a `stop()` asked between
     chunks (`_solve.drive`: the same loop, compiled programs, reordering and timings),
@@ -143,14 +142,14 @@ def optimize(
     mesh, options, stages = warm_start(mesh, energy, rho, u, domain, options, resume=resumed)
     opt = make_optimizer(mesh, energy, method, rho=rho, u=u, domain=domain, options=options)
     saving.update(origin=origin, stages=stages)
-    sol, interrupted = _drive_with_progress(opt, mesh, chunk, progress, stop, saving, on_compile)
+    sol, interrupted = _drive_with_progress(opt, mesh, chunk, progress, stop, saving)
     sol = with_stages(sol, stages, opt.method_name)
     if not interrupted:
         sol = with_improved_angles(sol, opt, options, domain)
     return sol, interrupted
 
 
-def _drive_with_progress(opt, mesh, chunk, progress, stop, saving, on_compile=None):
+def _drive_with_progress(opt, mesh, chunk, progress, stop, saving):
     max_steps = opt.max_steps
 
     def tell(phase, carry):
@@ -162,12 +161,7 @@ def _drive_with_progress(opt, mesh, chunk, progress, stop, saving, on_compile=No
         progress(ProgressEvent(phase, int(carry.k), max_steps, float(carry.energy), float(angle)))
 
     if progress is None:
-        return drive(opt, mesh, chunk=chunk, stop=stop, on_compile=on_compile, **saving)
-
-    def compiling():
-        if on_compile is not None:
-            on_compile()
-        progress(ProgressEvent("compiling", 0, max_steps))
+        return drive(opt, mesh, chunk=chunk, stop=stop, **saving)
 
     sol, interrupted = drive(
         opt,
@@ -175,7 +169,7 @@ def _drive_with_progress(opt, mesh, chunk, progress, stop, saving, on_compile=No
         chunk=chunk,
         stop=stop,
         **saving,
-        on_compile=compiling,
+        on_compile=lambda: progress(ProgressEvent("compiling", 0, max_steps)),
         on_chunk=lambda c: None if bool(c.done) else tell("running", c),
     )
     h = sol.history

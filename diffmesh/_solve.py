@@ -32,7 +32,13 @@ import numpy as np
 
 from . import _checkpoint
 from ._angles import improve_angles
-from ._boundary import collapse_floor, host_trace_targets, local_spacing, trace_targets
+from ._boundary import (
+    TRACE_EXPONENT,
+    collapse_floor,
+    host_trace_targets,
+    local_spacing,
+    trace_targets,
+)
 from ._checkpoint import checkpoints
 from ._density import Uniform
 from ._domain import Polygon
@@ -357,7 +363,7 @@ def _host_targets(opt: Optimizer, mesh: Mesh):
         and sharded_devices(mesh) is None
     ):
         return None
-    weight = max(float(rho.value), 0.0) ** 0.25  # `trace_targets`' exponent
+    weight = max(float(rho.value), 0.0) ** TRACE_EXPONENT
     return device_array(
         host_trace_targets(
             host_array(mesh.points),
