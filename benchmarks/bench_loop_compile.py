@@ -3,11 +3,15 @@ vertices, the unit square), with the boundary placement (`Problem.trace`, the de
 and without it (`boundary="fixed"`), with JAX's persistent cache off; each in a fresh
 process, alternating, so that nothing is reused between them.
 
-Why: the placement (`Optimizer._place_boundary`) holds a second copy of the flips, the
-feasibility limit and the energy in the loop's body; this measures what that copy costs
-the cold start of `diffmesh run`.
+Why: the placement (`Problem.trace`) used to hold a second copy of the flips, the
+feasibility limit and the energy in the loop's body (`Optimizer._place_boundary`, until
+2026-12-22); it now runs in the method's own search (`Placement`, `FixedPoint.placed_step`),
+and this measures what the placement still costs the cold start of `diffmesh run`.
 
-Run:  python benchmarks/bench_loop_compile.py --repeats 3
+`--extra "LABEL=PATH"` (repeatable) adds the default boundary with PATH first on
+`PYTHONPATH` (a worktree of an older commit), measured in the same alternation.
+
+Run:  python benchmarks/bench_loop_compile.py --repeats 3 [--extra "before=/tmp/wt"]
 Writes benchmarks/results/loop_compile.json.
 """
 
@@ -15,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -32,7 +37,7 @@ from diffmesh._config import load_config
 jax.config.update("jax_enable_compilation_cache", False)
 cfg = load_config(None, [])
 mesh, kw = _run.build_start(cfg)
-boundary = None if sys.argv[1] == "default" else sys.argv[1]
+boundary = None if sys.argv[1] in ("default", "extra") else sys.argv[1]
 opts = dataclasses.replace(kw["options"], boundary=boundary, warm_start=0)
 opt = _solve.make_optimizer(mesh, "odt", None, rho=kw["rho"], u=kw["u"], domain=kw["domain"], options=opts)
 carry = _solve._jit_init(opt, mesh, _solve._host_evaluation(opt, mesh), _solve._host_targets(opt, mesh))
@@ -50,15 +55,19 @@ def table(doc: dict) -> str:
     lines = [
         f"Measured {meta['date']} on {meta['machine']} ({meta['cpus']} CPUs), commit "
         f"`{meta['commit']}`, `python benchmarks/bench_loop_compile.py --repeats "
-        f"{meta['repeats']}`; median of the runs (all runs in the file).",
+        f"{meta['repeats']}"
+        + "".join(f' --extra "{e.split("=", 1)[0]}=..."' for e in meta.get("extra") or ())
+        + "`; median of the runs (all runs in the file).",
         "",
-        "| boundary | `Problem.trace` | lower (s) | XLA compile (s) |",
-        "|---|---|---|---|",
+        "| code | boundary | `Problem.trace` | lower (s) | XLA compile (s) |",
+        "|---|---|---|---|---|",
     ]
     for r in doc["rows"]:
         name = "default (trace)" if r["boundary"] == "default" else f'`"{r["boundary"]}"`'
+        code = r.get("code", "this commit")
         lines.append(
-            f"| {name} | {r['trace']} | {r['median_lower_s']:.2f} | {r['median_compile_s']:.2f} |"
+            f"| {code} | {name} | {r['trace']} | {r['median_lower_s']:.2f} "
+            f"| {r['median_compile_s']:.2f} |"
         )
     return "\n".join(lines)
 
@@ -67,20 +76,37 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--readme", action="store_true", help="write the README table too")
+    ap.add_argument("--extra", action="append", default=[], help="LABEL=PATH: older code")
     args = ap.parse_args()
     sys.path.insert(0, str(Path(__file__).parent))
     from _readme import run_meta, save
 
-    runs = {"default": [], "fixed": []}
+    variants = {
+        "default": ("this commit", "default", None),
+        "fixed": ("this commit", "fixed", None),
+    }
+    for item in args.extra:
+        label, path = item.split("=", 1)
+        variants[label] = (label, "extra", path)
+    runs = {name: [] for name in variants}
     for _ in range(args.repeats):
-        for name in runs:
+        for name, (_, arg, path) in variants.items():
+            env = dict(os.environ)
+            if path:
+                env["PYTHONPATH"] = os.pathsep.join(filter(None, [path, env.get("PYTHONPATH")]))
             out = subprocess.run(
-                [sys.executable, "-c", CHILD, name], capture_output=True, text=True, check=True
+                [sys.executable, "-c", CHILD, arg],
+                capture_output=True,
+                text=True,
+                check=True,
+                env=env,
+                cwd=path or None,
             )
             runs[name].append(json.loads(out.stdout.strip().splitlines()[-1]))
     rows = [
         dict(
-            boundary=name,
+            code=variants[name][0],
+            boundary="default" if variants[name][1] == "extra" else name,
             trace=rs[0]["trace"],
             runs=rs,
             median_lower_s=round(statistics.median(r["lower_s"] for r in rs), 3),
@@ -90,7 +116,7 @@ def main() -> None:
     ]
     save(
         RESULTS,
-        dict(meta=run_meta(repeats=args.repeats), rows=rows),
+        dict(meta=run_meta(repeats=args.repeats, extra=args.extra), rows=rows),
         "loop_compile",
         table,
         args.readme,

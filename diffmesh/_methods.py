@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from ._descent import diagonal_newton_direction
 from ._dtype import for_predicates
 from ._problem import Problem
-from ._search import FeasibleBacktracking
+from ._search import PLACE_SAFETY, FeasibleBacktracking, Placement
 
 
 class Step(eqx.Module):
@@ -53,6 +53,23 @@ class AbstractMethod(eqx.Module):
     def step(self, problem: Problem, mesh, state, energy, k) -> Step:
         """One iteration."""
 
+    def placed_step(self, problem: Problem, mesh, state, energy, k, placement: Placement) -> Step:
+        """One iteration after the boundary placement (`Placement`), which restarts the
+        method at the placed mesh (`init`); the step's flips count the placement's."""
+        search = FeasibleBacktracking(safety=PLACE_SAFETY)
+        zero = jnp.zeros_like(mesh.points)
+        keep = search.rejected(mesh, energy, zero, zero)
+        res = search.search(
+            problem, mesh, placement.move, energy, k, keep, placement, True, self.needs_update
+        )
+        state = jax.lax.cond(
+            res.accepted,
+            lambda: self.init(problem, res.mesh, (res.energy, res.gradient, res.direction)),
+            lambda: state,
+        )
+        s = self.step(problem, res.mesh, state, res.energy, k)
+        return eqx.tree_at(lambda s: s.n_flips, s, s.n_flips + res.n_flips)
+
 
 class FixedPoint(AbstractMethod):
     """The energy's closed-form fixed-point map as a descent, with `FeasibleBacktracking`
@@ -73,26 +90,43 @@ class FixedPoint(AbstractMethod):
         return g, d
 
     def step(self, problem, mesh, state, energy, k):
+        return self._tries(problem, mesh, state, energy, k, None)
+
+    def placed_step(self, problem, mesh, state, energy, k, placement):
+        return self._tries(problem, mesh, state, energy, k, placement)
+
+    def _tries(self, problem, mesh, state, energy, k, placement):
         gradient, direction = state
         keep = self.search.rejected(mesh, energy, gradient, direction)
 
-        # Both tries are one `lax.while_loop` around a single search, so the flip loop
-        # and the energy evaluation appear once in the compiled program (compile time).
+        # The tries are one `lax.while_loop` around a single search, so the flip loop
+        # and the energy evaluation appear once in the compiled program (compile time):
+        # the boundary placement first (try -1, kept or not without an energy test; the
+        # method restarts from its mesh, whose evaluation is the carry `init` takes),
+        # then the step to `update`, then the diagonally preconditioned gradient.
         def body(c):
-            tries, _ = c
-            d = jax.lax.cond(
-                tries == 0,
-                lambda: direction,  # the step to `update`, from the carry
-                lambda: diagonal_newton_direction(mesh, gradient),
-            )
-            return tries + 1, self.search.search(problem, mesh, d, energy, k, keep)
+            tries, res, placed = c
+            branches = [
+                lambda: res.direction,
+                lambda: diagonal_newton_direction(res.mesh, res.gradient),
+            ]
+            if placement is not None:
+                branches.insert(0, lambda: placement.move)
+            d = jax.lax.switch(tries - first, branches)
+            out = self.search.search(problem, res.mesh, d, res.energy, k, res, placement, tries < 0)
+            if placement is not None:
+                placed = jnp.where(tries < 0, out.n_flips, placed)
+                fresh = self.search.rejected(out.mesh, out.energy, out.gradient, out.direction)
+                out = jax.tree.map(lambda a, b: jnp.where(tries < 0, a, b), fresh, out)
+            return tries + 1, out, placed
 
-        _, res = jax.lax.while_loop(
-            lambda c: (c[0] < 2) & ~c[1].accepted, body, (jnp.int32(0), keep)
+        first = 0 if placement is None else -1
+        _, res, placed = jax.lax.while_loop(
+            lambda c: (c[0] < 2) & ~c[1].accepted, body, (jnp.int32(first), keep, jnp.int32(0))
         )
         return Step(
             res.mesh,
-            res.n_flips,
+            res.n_flips + placed,
             res.energy,
             res.gradient,
             res.alpha,

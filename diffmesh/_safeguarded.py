@@ -160,33 +160,63 @@ class Safeguarded(AbstractMethod):
         return -r, st.zg
 
     def step(self, problem, mesh, state, energy, k):
-        st = state
-        g, fp = st.gradient, st.fixed_point
-        qn, zg = self._direction(problem, mesh, st)
-        qn = problem.constrain(mesh, qn)
-        # not a descent direction (a stale model): the fixed point's step instead
-        descent = _dot(qn, g) < 0
-        qn = jnp.where(descent, qn, fp)
-        keep = self.search.rejected(mesh, energy, g, fp)
+        return self._tries(problem, mesh, state, energy, k, None)
 
+    def placed_step(self, problem, mesh, state, energy, k, placement):
+        return self._tries(problem, mesh, state, energy, k, placement)
+
+    def _tries(self, problem, mesh, state, energy, k, placement):
+        keep = self.search.rejected(mesh, energy, state.gradient, state.fixed_point)
+
+        def quasi_newton(m, st):
+            qn, zg = self._direction(problem, m, st)
+            qn = problem.constrain(m, qn)
+            # not a descent direction (a stale model): the fixed point's step instead
+            return jnp.where(_dot(qn, st.gradient) < 0, qn, st.fixed_point), zg
+
+        # One `lax.while_loop` around a single search (as `FixedPoint`): the boundary
+        # placement first (try -1; a moved mesh restarts the method, `init`, from the
+        # placed mesh's evaluation), then the quasi-Newton direction, the fixed point's
+        # step and the diagonally preconditioned gradient
         def body(c):
-            tries, _ = c
-            d = jax.lax.switch(
-                jnp.minimum(tries, 2),
-                [lambda: qn, lambda: fp, lambda: diagonal_newton_direction(mesh, g)],
-            )
-            return tries + 1, self.search.search(problem, mesh, d, energy, k, keep)
+            tries, res, st, base, zg, placed = c
+            branches = [
+                lambda: quasi_newton(res.mesh, st),
+                lambda: (st.fixed_point, zg),
+                lambda: (diagonal_newton_direction(res.mesh, st.gradient), zg),
+            ]
+            if placement is not None:
+                branches.insert(0, lambda: (placement.move, zg))
+            d, zg = jax.lax.switch(jnp.minimum(tries - first, len(branches) - 1), branches)
+            out = self.search.search(problem, res.mesh, d, res.energy, k, res, placement, tries < 0)
+            if placement is not None:
+                placing = tries < 0
+                placed = jnp.where(placing, out.n_flips, placed)
+                restart = placing & out.accepted
+                evaluation = (out.energy, out.gradient, out.direction)
+                st = jax.tree.map(
+                    lambda a, b: jnp.where(restart, a, b),
+                    self.init(problem, out.mesh, evaluation),
+                    st,
+                )
+                base = jnp.where(placing, out.mesh.points, base)
+                fresh = self.search.rejected(out.mesh, out.energy, st.gradient, st.fixed_point)
+                out = jax.tree.map(lambda a, b: jnp.where(placing, a, b), fresh, out)
+            return tries + 1, out, st, base, zg, placed
 
-        tries, res = jax.lax.while_loop(
-            lambda c: (c[0] < 3) & ~c[1].accepted, body, (jnp.int32(0), keep)
+        first = 0 if placement is None else -1
+        init = (jnp.int32(first), keep, state, mesh.points, state.zg, jnp.int32(0))
+        tries, res, st, base, zg, placed = jax.lax.while_loop(
+            lambda c: (c[0] < 3) & ~c[1].accepted, body, init
         )
+        g = st.gradient
         # the quasi-Newton direction failed: forget the model. `reset` (the history's
         # record) is the memory policy's: a flipping pass under memory="reset"
         reset = jnp.asarray(False)
         if self.reset_on_flip:
             reset = res.n_flips > 0
         forget = (res.accepted & (tries > 1)) | reset
-        s_new = res.mesh.points - mesh.points
+        s_new = res.mesh.points - base
         y_new = res.gradient - g
         sy = _dot(s_new, y_new)
         ok = res.accepted & (sy > 1e-10 * jnp.sqrt(_dot(s_new, s_new) * _dot(y_new, y_new)))
@@ -199,7 +229,7 @@ class Safeguarded(AbstractMethod):
             valid = jnp.where(ok, push(valid, jnp.asarray(True)), valid)
             new = SafeguardedState(res.gradient, res.direction, s, y, valid, st.direction, zg)
         else:
-            used = res.mesh.points - mesh.points
+            used = res.mesh.points - base
             alpha = jnp.where(res.alpha > 0, res.alpha, 1.0)
             d_used = jnp.where(res.accepted & ~forget, used / alpha, jnp.zeros_like(used))
             new = SafeguardedState(
@@ -212,4 +242,4 @@ class Safeguarded(AbstractMethod):
                 zg,
             )
         new = jax.tree.map(lambda a, b: jnp.where(res.accepted, a, b), new, st)
-        return Step(res.mesh, res.n_flips, res.energy, res.gradient, res.alpha, reset, new)
+        return Step(res.mesh, res.n_flips + placed, res.energy, res.gradient, res.alpha, reset, new)

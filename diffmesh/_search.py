@@ -17,6 +17,12 @@ from ._boundary import collapse_floor, feasible_steps
 from ._dtype import rounding_floor
 
 
+PLACE_SAFETY = 0.9
+"""The fraction of the largest non-inverting move a boundary placement takes."""
+PLACE_REACH = 1.0 / 3.0
+"""The longest boundary placement move per iteration, over the longest incident edge."""
+
+
 def hold_blocking(
     p, tri, d, safety, fraction, max_rounds: int = 16, scale_rounds: int = 8, floor=None
 ):
@@ -78,6 +84,25 @@ def hold_blocking(
     return d, jnp.min(steps)  # `max_feasible_step` of the returned step
 
 
+class Placement(eqx.Module):
+    """An iteration's boundary placement (`Problem.trace`): the sliding vertices' moves
+    towards their trace targets (`trace_targets`), each at most `PLACE_REACH` of its
+    longest incident edge, zero for every other vertex.
+
+    `FeasibleBacktracking.search` takes it in its placing mode: the move is cut to
+    validity like any step (`PLACE_SAFETY`, a block at the full move), flipped and
+    evaluated, and kept without an energy test (the placement changes the boundary's
+    discretisation, so the energies before and after do not compare). A full move
+    lands exactly on the target (on the segment's line), when the target was within
+    reach and no triangle slowed the vertex.
+    """
+
+    move: jax.Array
+    targets: jax.Array
+    reach: jax.Array
+    tol: jax.Array
+
+
 class StepResult(eqx.Module):
     """One accepted (or rejected) step: the new mesh and what the loop records."""
 
@@ -116,23 +141,69 @@ class FeasibleBacktracking(eqx.Module):
         zero = jnp.zeros_like(energy)
         return StepResult(mesh, jnp.int32(0), energy, gradient, direction, zero, jnp.asarray(False))
 
-    def search(self, problem, mesh, d, e0, k, keep: StepResult) -> StepResult:
+    def search(
+        self,
+        problem,
+        mesh,
+        d,
+        e0,
+        k,
+        keep: StepResult,
+        placement: Placement | None = None,
+        placing=False,
+        with_update: bool = True,
+    ) -> StepResult:
         """Search along `d` from `mesh` (energy `e0`) at iteration `k`; `keep` is
-        returned when no step is accepted."""
+        returned when no step is accepted.
+
+        With a `placement` and a true (traced) `placing`, `d` is `placement.move` and
+        the search is the boundary placement (`Placement`): one trial, no energy test,
+        accepted when some vertex moves. One search serves both, so the flips, the
+        feasibility limit and the evaluation are in a method's compiled program once
+        (`FixedPoint.step`). `with_update=False`: the evaluation without the fixed point's
+        update (its direction is then zero), for a method that has no use for it.
+        """
         p, tri = mesh.points, mesh.triangles
+        if placement is None:
+            placing = False
+
+            def pick(placed, searched):
+                return searched
+        else:
+            placing = jnp.asarray(placing)
+
+            def pick(placed, searched):
+                return jnp.where(placing, placed, searched)
+
+        safety = pick(jnp.asarray(PLACE_SAFETY, p.dtype), self.safety)
         # One vertex heading into a degenerate triangle must not stall all the others:
-        # vertices of triangles that would block a step of 1/2 are slowed, or wait.
-        d, amax = hold_blocking(p, tri, d, self.safety, 0.5, floor=collapse_floor(mesh))
-        cap = self.safety * amax
-        alpha = jnp.minimum(self.relaxation, cap)
+        # vertices of triangles that would block a step of 1/2 (a placement: of all of
+        # it) are slowed, or wait.
+        wanted = d
+        fraction = pick(jnp.asarray(1.0, p.dtype), 0.5)
+        d, amax = hold_blocking(p, tri, d, safety, fraction, floor=collapse_floor(mesh))
+        cap = safety * amax
+        alpha = jnp.minimum(pick(jnp.asarray(1.0, p.dtype), self.relaxation), cap)
+        go = True
+        if placement is not None:
+            # slowed vertices (`hold_blocking`) take their slowed step, not the target
+            whole = jnp.all(d == wanted, axis=-1, keepdims=True)
+            snap = placing & placement.reach[:, None] & whole & (jnp.abs(d) > 0)
+            go = ~placing | (alpha * jnp.max(jnp.abs(d)) > placement.tol)
         # rounding: equal energies are not an increase (1e-14 in float64; 32 ulps in
         # float32, whose sums of 1e5 terms round at that level)
         slack = max(1e-14, rounding_floor(e0.dtype, 32.0)) * jnp.abs(e0)
 
         def attempt(a):
-            m = mesh.with_points(problem.project(mesh, p + a * d, p))
-            m, n_flips = problem.flip_if_due(m, k)
-            e, g, dn = problem.evaluate(m, with_update=True)
+            y = p + a * d
+            q = problem.project(mesh, y, p)
+            if placement is not None:
+                # a full placement lands exactly on the target, unprojected
+                q = jnp.where(placing, jnp.where(snap & (a >= 1.0), placement.targets, y), q)
+            m, n_flips = problem.flip_if_due(mesh.with_points(q), k)
+            e, g, dn = problem.evaluate(m, with_update=with_update)
+            if dn is None:  # no update asked for
+                dn = jnp.zeros_like(g)
             return m, n_flips, e, g, dn
 
         def cond(c):
@@ -141,7 +212,9 @@ class FeasibleBacktracking(eqx.Module):
             # then (measured: a Lloyd direction that raised the energy at every length
             # cost 40 evaluations per try, 20 of them past min_alpha)
             more = (it == 0) | (a >= self.min_alpha)
-            return ((e1 > e0 + slack) | ~jnp.isfinite(e1)) & (it <= self.max_halvings) & more
+            worse = ((e1 > e0 + slack) | ~jnp.isfinite(e1)) & (it <= self.max_halvings) & more
+            # a placement has one trial
+            return go & pick(it == 0, worse)
 
         def body(c):
             a, it, _ = c
@@ -160,6 +233,7 @@ class FeasibleBacktracking(eqx.Module):
         # stalled at 0.6 degrees)
         moved = jnp.any(m.points != p)
         ok = (e1 <= e0 + slack) & jnp.isfinite(e1) & (alpha >= self.min_alpha) & moved
+        ok = pick(go, ok)
         new = StepResult(m, n_flips, e1, g1, d1, alpha, ok)
         old = eqx.tree_at(lambda r: (r.energy, r.accepted), keep, (e0, ok))
         return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)

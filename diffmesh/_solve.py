@@ -34,7 +34,6 @@ from . import _checkpoint
 from ._angles import improve_angles
 from ._boundary import (
     TRACE_EXPONENT,
-    collapse_floor,
     host_trace_targets,
     local_spacing,
     trace_targets,
@@ -72,7 +71,7 @@ from ._options import (
 from ._problem import Problem
 from ._rebalance import rebalance_boundary, vertex_weight
 from ._safeguarded import RULES as SAFEGUARDED_RULES, Safeguarded
-from ._search import FeasibleBacktracking, hold_blocking
+from ._search import PLACE_REACH, FeasibleBacktracking, Placement
 from ._shard import shard_mesh, sharded_devices
 from ._solution import HISTORY_KEYS, Result, Solution
 from ._trace_cache import persistent_jit
@@ -107,12 +106,6 @@ class LoopState(eqx.Module):
     stuck: jax.Array
     history: dict
     targets: jax.Array | None = None
-
-
-_PLACE_SAFETY = 0.9
-"""The fraction of the largest non-inverting move a boundary placement takes."""
-_PLACE_REACH = 1.0 / 3.0
-"""The longest boundary placement move per iteration, over the longest incident edge."""
 
 
 def _record(history: dict, k, values: dict) -> dict:
@@ -181,14 +174,15 @@ class Optimizer(eqx.Module):
             targets=targets,
         )
 
-    def _place_boundary(self, c: LoopState) -> tuple[LoopState, jax.Array]:
-        """Move the sliding vertices towards their trace targets (`trace_targets`) as far
-        as every triangle stays valid, flip, and restart the method there: `(carry,
-        n_flips)`. Sliding vertices of a triangle that would invert before the target
-        are slowed or wait (the method moves the interior vertex in the way); nothing
-        happens (and the method's memory is kept) when no vertex can move."""
+    def _placement(self, c: LoopState) -> Placement:
+        """This iteration's boundary placement (`Placement`): the sliding vertices towards
+        their trace targets (`trace_targets`), as far as every triangle stays valid (the
+        search's limit), then flipped; the method restarts there. Sliding vertices of a
+        triangle that would invert before the target are slowed or wait (the method
+        moves the interior vertex in the way); nothing happens (and the method's memory
+        is kept) when no vertex can move."""
         mesh = c.mesh
-        p, tri = mesh.points, mesh.triangles
+        p = mesh.points
         sliding = (mesh.vertex_kind == VertexKind.SLIDING)[:, None]
         d = jnp.where(sliding, c.targets - p, 0.0)
         # at most a third of the longest incident edge per iteration (the shortest would
@@ -196,37 +190,21 @@ class Optimizer(eqx.Module):
         # far target is reached through many small, valid moves (the connectivity along
         # the way changes), not blocked by the first triangle it would invert
         dn = jnp.linalg.norm(d, axis=-1)
-        limit = _PLACE_REACH * local_spacing(mesh, longest=True)
-        reach = dn <= limit
+        limit = PLACE_REACH * local_spacing(mesh, longest=True)
         d = d * jnp.minimum(1.0, limit / jnp.where(dn > 0, dn, 1.0))[:, None]
-        wanted = d
-        d, amax = hold_blocking(p, tri, d, _PLACE_SAFETY, 1.0, floor=collapse_floor(mesh))
-        alpha = jnp.minimum(1.0, _PLACE_SAFETY * amax)
-        # slowed vertices (`hold_blocking`) take their slowed step, not the target
-        whole = jnp.all(d == wanted, axis=-1, keepdims=True)
         tol = 1e-10 * jnp.sqrt(jnp.asarray(self.problem.scale, p.dtype))
-        movable = alpha * jnp.max(jnp.abs(d)) > tol
-
-        def place(c):
-            # a full step lands exactly on the target (on the segment line)
-            full = (alpha >= 1.0) & reach[:, None] & whole & (jnp.abs(d) > 0)
-            q = jnp.where(full, c.targets, p + alpha * d)
-            m, n_flips = self.problem.flip_if_due(mesh.with_points(q), c.k)
-            evaluation = self.problem.evaluate(m, with_update=self.method.needs_update)
-            state = self.method.init(self.problem, m, evaluation)
-            return dataclasses.replace(c, mesh=m, method_state=state, energy=evaluation[0]), n_flips
-
-        return jax.lax.cond(movable, place, lambda c: (c, jnp.int32(0)), c)
+        return Placement(move=d, targets=c.targets, reach=dn <= limit, tol=tol)
 
     def step(self, c: LoopState) -> LoopState:
         """One iteration: the boundary placement (`Problem.trace`), the method's step,
         then the metrics, termination and history."""
         old = c.mesh.points
-        placed = jnp.int32(0)
+        args = (self.problem, c.mesh, c.method_state, c.energy, c.k)
         if self.problem.trace:
-            c, placed = self._place_boundary(c)
-        s = self.method.step(self.problem, c.mesh, c.method_state, c.energy, c.k)
-        mesh, e, n_flips, alpha = s.mesh, s.energy, s.n_flips + placed, s.alpha
+            s = self.method.placed_step(*args, self._placement(c))
+        else:
+            s = self.method.step(*args)
+        mesh, e, n_flips, alpha = s.mesh, s.energy, s.n_flips, s.alpha
         gn = jnp.max(jnp.abs(s.gradient))
         disp = jnp.linalg.norm(mesh.points - old, axis=-1)
         ang, n_inv, max_disp = loop_metrics(

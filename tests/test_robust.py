@@ -202,6 +202,46 @@ def test_trace_boundary_slides_to_the_model_and_stays_on_the_segments(energy):
     _check_run(start, sol, min_angle=30.0, max_angle=120.0)
 
 
+def _primitive_count(jaxpr, name: str) -> int:
+    """How many equations of primitive `name` a jaxpr holds, its sub-jaxprs included."""
+    from jax.extend import core as jcore
+
+    n = 0
+    for eqn in jaxpr.eqns:
+        n += eqn.primitive.name == name
+        for param in eqn.params.values():
+            for sub in param if isinstance(param, (list, tuple)) else [param]:
+                if isinstance(sub, jcore.ClosedJaxpr):
+                    n += _primitive_count(sub.jaxpr, name)
+                elif isinstance(sub, jcore.Jaxpr):
+                    n += _primitive_count(sub, name)
+    return n
+
+
+@pytest.mark.parametrize(("energy", "method"), [("odt", "odt-fixed-point"), ("cvt", "lbfgs")])
+def test_the_placement_shares_the_steps_search(energy, method):
+    """The boundary placement runs in the method's own search (`Placement`): one
+    iteration's program has as many loops (the flips, the feasibility rounds, the trials)
+    and scatters (the energy's and the feasibility's accumulations) with the placement as
+    without it (`boundary="fixed"`). Before, the placement held its own copy of each:
+    6 loops and 7 scatter-adds against 4 and 4 (ODT fixed point)."""
+    import jax
+
+    from diffmesh._solve import make_optimizer
+
+    start = dm.initial_mesh(SQ, 200, seed=3)
+    counts = {}
+    for boundary in ("trace", "fixed"):
+        opt = make_optimizer(
+            start, energy, method, domain=SQ, options=dm.SolverOptions(boundary=boundary)
+        )
+        assert opt.problem.trace == (boundary == "trace")
+        jaxpr = jax.make_jaxpr(opt.step)(opt.init(start)).jaxpr
+        counts[boundary] = [_primitive_count(jaxpr, p) for p in ("while", "scatter-add")]
+    assert counts["trace"] == counts["fixed"], counts
+    assert counts["fixed"][0] >= 3  # the count sees inside the loops
+
+
 def test_boundary_options_resolve_and_refuse_contradictions():
     assert dm.SolverOptions().boundary_rule == "trace"
     assert dm.SolverOptions(fix_boundary=True).boundary_rule == "fixed"
