@@ -116,8 +116,7 @@ class FixedPoint(AbstractMethod):
             out = self.search.search(problem, res.mesh, d, res.energy, k, res, placement, tries < 0)
             if placement is not None:
                 placed = jnp.where(tries < 0, out.n_flips, placed)
-                fresh = self.search.rejected(out.mesh, out.energy, out.gradient, out.direction)
-                out = jax.tree.map(lambda a, b: jnp.where(tries < 0, a, b), fresh, out)
+                out = out.as_start(tries < 0)
             return tries + 1, out, placed
 
         first = 0 if placement is None else -1

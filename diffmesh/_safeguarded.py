@@ -168,6 +168,28 @@ class Safeguarded(AbstractMethod):
     def _tries(self, problem, mesh, state, energy, k, placement):
         keep = self.search.rejected(mesh, energy, state.gradient, state.fixed_point)
 
+        def restarted(st, moved, g, fp):
+            # `init` at the placed mesh, without copying the memory buffers: its pairs
+            # are marked invalid instead of zeroed, and every use of a pair is masked by
+            # `valid` (the directions below, and the pushes after the loop)
+            if placement is None:
+                return st
+
+            def pick(new, old):
+                return jnp.where(moved, new, old)
+
+            return eqx.tree_at(
+                lambda s: (s.gradient, s.fixed_point, s.valid, s.direction, s.zg),
+                st,
+                (
+                    pick(g, st.gradient),
+                    pick(fp, st.fixed_point),
+                    st.valid & ~moved,
+                    pick(jnp.zeros_like(st.direction), st.direction),
+                    pick(jnp.zeros_like(st.zg), st.zg),
+                ),
+            )
+
         def quasi_newton(m, st):
             qn, zg = self._direction(problem, m, st)
             qn = problem.constrain(m, qn)
@@ -177,13 +199,17 @@ class Safeguarded(AbstractMethod):
         # One `lax.while_loop` around a single search (as `FixedPoint`): the boundary
         # placement first (try -1; a moved mesh restarts the method, `init`, from the
         # placed mesh's evaluation), then the quasi-Newton direction, the fixed point's
-        # step and the diagonally preconditioned gradient
+        # step and the diagonally preconditioned gradient. `res` carries the current
+        # mesh's gradient and fixed-point step (`rejected`).
         def body(c):
-            tries, res, st, base, zg, placed = c
+            tries, res, zg, base = c
+            moved = base[0]
             branches = [
-                lambda: quasi_newton(res.mesh, st),
-                lambda: (st.fixed_point, zg),
-                lambda: (diagonal_newton_direction(res.mesh, st.gradient), zg),
+                lambda: quasi_newton(
+                    res.mesh, restarted(state, moved, res.gradient, res.direction)
+                ),
+                lambda: (res.direction, zg),
+                lambda: (diagonal_newton_direction(res.mesh, res.gradient), zg),
             ]
             if placement is not None:
                 branches.insert(0, lambda: (placement.move, zg))
@@ -191,25 +217,21 @@ class Safeguarded(AbstractMethod):
             out = self.search.search(problem, res.mesh, d, res.energy, k, res, placement, tries < 0)
             if placement is not None:
                 placing = tries < 0
-                placed = jnp.where(placing, out.n_flips, placed)
-                restart = placing & out.accepted
-                evaluation = (out.energy, out.gradient, out.direction)
-                st = jax.tree.map(
-                    lambda a, b: jnp.where(restart, a, b),
-                    self.init(problem, out.mesh, evaluation),
-                    st,
+                base = jax.tree.map(
+                    lambda a, b: jnp.where(placing, a, b),
+                    (out.accepted, out.mesh.points, out.gradient, out.direction, out.n_flips),
+                    base,
                 )
-                base = jnp.where(placing, out.mesh.points, base)
-                fresh = self.search.rejected(out.mesh, out.energy, st.gradient, st.fixed_point)
-                out = jax.tree.map(lambda a, b: jnp.where(placing, a, b), fresh, out)
-            return tries + 1, out, st, base, zg, placed
+                out = out.as_start(placing)
+            return tries + 1, out, zg, base
 
         first = 0 if placement is None else -1
-        init = (jnp.int32(first), keep, state, mesh.points, state.zg, jnp.int32(0))
-        tries, res, st, base, zg, placed = jax.lax.while_loop(
+        base = (jnp.asarray(False), mesh.points, state.gradient, state.fixed_point, jnp.int32(0))
+        init = (jnp.int32(first), keep, state.zg, base)
+        tries, res, zg, (moved, base, g, fp, placed) = jax.lax.while_loop(
             lambda c: (c[0] < 3) & ~c[1].accepted, body, init
         )
-        g = st.gradient
+        st = restarted(state, moved, g, fp)
         # the quasi-Newton direction failed: forget the model. `reset` (the history's
         # record) is the memory policy's: a flipping pass under memory="reset"
         reset = jnp.asarray(False)

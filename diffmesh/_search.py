@@ -114,6 +114,20 @@ class StepResult(eqx.Module):
     alpha: jax.Array
     accepted: jax.Array
 
+    def as_start(self, where) -> StepResult:
+        """Where `where`: this result as the start of a method's tries (the placement's,
+        `Placement`): the same mesh, energy and vectors, no step taken (what
+        `FeasibleBacktracking.rejected` gives for them)."""
+        return eqx.tree_at(
+            lambda r: (r.n_flips, r.alpha, r.accepted),
+            self,
+            (
+                jnp.where(where, 0, self.n_flips).astype(self.n_flips.dtype),
+                jnp.where(where, 0.0, self.alpha).astype(self.alpha.dtype),
+                self.accepted & ~where,
+            ),
+        )
+
 
 class FeasibleBacktracking(eqx.Module):
     """Step along a direction, cut to keep every triangle valid, flipped to $DT_u$, and
