@@ -62,6 +62,25 @@ def run_meta(**extra) -> dict:
     )
 
 
+def measured_on(meta: dict) -> str:
+    """The start of a table's caption: when, on what, at which commit."""
+    return (
+        f"Measured {meta['date']} on {meta['machine']} ({meta['cpus']} CPUs), commit "
+        f"`{meta['commit']}`"
+    )
+
+
+def extra_flags(meta: dict) -> str:
+    """The `--extra LABEL=...` arguments of a run, as its caption shows them (labels only:
+    the paths were a machine's own folders)."""
+    return "".join(f' --extra "{e.split("=", 1)[0]}=..."' for e in meta.get("extra") or ())
+
+
+def first_on_path(env: dict, path: str) -> dict:
+    """`env` with `path` first on `PYTHONPATH`."""
+    return dict(env, PYTHONPATH=os.pathsep.join(filter(None, [path, env.get("PYTHONPATH")])))
+
+
 def save(path, doc: dict, tag: str, table, readme: bool) -> None:
     """Write the results `doc` to `path` (atomically), print its table, and with
     `readme` put the table into benchmarks/README.md's section `tag`."""

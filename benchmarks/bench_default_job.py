@@ -39,6 +39,12 @@ import time
 from pathlib import Path
 
 
+# the shared helpers beside this script (`benchmarks/_readme.py`), also when a test
+# loads the script by its path
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _readme import extra_flags, first_on_path, measured_on, replace_section, run_meta, save  # noqa: E402
+
+
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "default_job.json"
 
@@ -82,19 +88,14 @@ def variants(alt_site: str | None, extra=()) -> dict[str, tuple[list[str], dict]
         "no trace cache": (cmd, dict(base, DIFFMESH_TRACE_CACHE="off")),
     }
 
-    def first_on_path(paths):
-        return dict(
-            base, PYTHONPATH=os.pathsep.join([paths, base.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-        )
-
     if alt_site:
         out[f"ml_dtypes {_version_in(alt_site)} first on PYTHONPATH"] = (
             cmd,
-            first_on_path(alt_site),
+            first_on_path(base, alt_site),
         )
     for item in extra:
         label, paths = item.split("=", 1)
-        out[label] = ([sys.executable, "-m", "diffmesh"], first_on_path(paths))
+        out[label] = ([sys.executable, "-m", "diffmesh"], first_on_path(base, paths))
     return out
 
 
@@ -158,11 +159,11 @@ def _versions() -> dict:
 def table(doc: dict) -> str:
     meta = doc["meta"]
     lines = [
-        f"Measured {meta['date']} on {meta['machine']} ({meta['cpus']} CPUs), commit "
-        f"`{meta['commit']}`, with `python benchmarks/bench_default_job.py --cold "
-        f"{meta['cold']} --warm {meta['warm']}"
+        measured_on(meta)
+        + f", with `python benchmarks/bench_default_job.py --cold {meta['cold']} --warm "
+        f"{meta['warm']}"
         + (" --alt-site DIR" if meta.get("alt_site") else "")
-        + "".join(f' --extra "{e.split("=", 1)[0]}=..."' for e in meta.get("extra") or ())
+        + extra_flags(meta)
         + "`; one process per run, wall time from start to exit; median (min-max) of the "
         "runs. The `--extra` rows run `python -m diffmesh run` with their folders first on "
         "`PYTHONPATH`.",
@@ -205,8 +206,6 @@ def main() -> None:
     ap.add_argument("--readme", action="store_true", help="write the README table too")
     ap.add_argument("--table", action="store_true", help="only re-render the README table")
     args = ap.parse_args()
-    sys.path.insert(0, str(Path(__file__).parent))
-    from _readme import replace_section, run_meta, save
 
     if args.table:
         replace_section("default_job", table(json.loads(RESULTS.read_text())))

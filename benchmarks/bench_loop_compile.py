@@ -26,6 +26,12 @@ import sys
 from pathlib import Path
 
 
+# the shared helpers beside this script (`benchmarks/_readme.py`), also when a test
+# loads the script by its path
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _readme import extra_flags, first_on_path, measured_on, run_meta, save  # noqa: E402
+
+
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "loop_compile.json"
 
@@ -34,6 +40,7 @@ import dataclasses, json, sys, time
 import jax, numpy as np
 from diffmesh import _run, _solve
 from diffmesh._config import load_config
+
 jax.config.update("jax_enable_compilation_cache", False)
 cfg = load_config(None, [])
 mesh, kw = _run.build_start(cfg)
@@ -53,10 +60,9 @@ print(json.dumps(dict(trace=bool(opt.problem.trace), lower_s=t1 - t0, compile_s=
 def table(doc: dict) -> str:
     meta = doc["meta"]
     lines = [
-        f"Measured {meta['date']} on {meta['machine']} ({meta['cpus']} CPUs), commit "
-        f"`{meta['commit']}`, `python benchmarks/bench_loop_compile.py --repeats "
-        f"{meta['repeats']}"
-        + "".join(f' --extra "{e.split("=", 1)[0]}=..."' for e in meta.get("extra") or ())
+        measured_on(meta)
+        + f", `python benchmarks/bench_loop_compile.py --repeats {meta['repeats']}"
+        + extra_flags(meta)
         + "`; median of the runs (all runs in the file).",
         "",
         "| code | boundary | `Problem.trace` | lower (s) | XLA compile (s) |",
@@ -78,8 +84,6 @@ def main() -> None:
     ap.add_argument("--readme", action="store_true", help="write the README table too")
     ap.add_argument("--extra", action="append", default=[], help="LABEL=PATH: older code")
     args = ap.parse_args()
-    sys.path.insert(0, str(Path(__file__).parent))
-    from _readme import run_meta, save
 
     variants = {
         "default": ("this commit", "default", None),
@@ -91,9 +95,7 @@ def main() -> None:
     runs = {name: [] for name in variants}
     for _ in range(args.repeats):
         for name, (_, arg, path) in variants.items():
-            env = dict(os.environ)
-            if path:
-                env["PYTHONPATH"] = os.pathsep.join(filter(None, [path, env.get("PYTHONPATH")]))
+            env = first_on_path(dict(os.environ), path) if path else None
             out = subprocess.run(
                 [sys.executable, "-c", CHILD, arg],
                 capture_output=True,

@@ -29,6 +29,12 @@ import time
 from pathlib import Path
 
 
+# the shared helpers beside this script (`benchmarks/_readme.py`), also when a test
+# loads the script by its path
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _readme import first_on_path, replace_section, run_meta, save  # noqa: E402
+
+
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "test_compile.json"
 SUMMARY = re.compile(r"^(?:=+ )?(.*\d+ (?:passed|failed|error).*) in ([0-9.]+)s")
@@ -57,13 +63,13 @@ def _row(name: str, counters: list[collections.Counter]) -> dict:
 
 def measure(extra: list[str]) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
-        env = dict(
-            os.environ,
-            DIFFMESH_TEST_JAX_CACHE=os.path.join(tmp, "cache"),
-            COMPILE_PROFILE_OUT=os.path.join(tmp, "profile"),
-            PYTHONPATH=os.pathsep.join(
-                filter(None, [str(ROOT / "benchmarks"), os.environ.get("PYTHONPATH")])
+        env = first_on_path(
+            dict(
+                os.environ,
+                DIFFMESH_TEST_JAX_CACHE=os.path.join(tmp, "cache"),
+                COMPILE_PROFILE_OUT=os.path.join(tmp, "profile"),
             ),
+            str(ROOT / "benchmarks"),
         )
         cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider"]
         t0 = time.perf_counter()
@@ -143,8 +149,6 @@ def main() -> None:
     ap.add_argument("--table", action="store_true", help="only re-render the saved table")
     ap.add_argument("pytest_args", nargs="*", help="extra pytest arguments")
     args = ap.parse_args()
-    sys.path.insert(0, str(Path(__file__).parent))
-    from _readme import replace_section, run_meta, save
 
     if args.table:
         doc = json.loads(RESULTS.read_text())
