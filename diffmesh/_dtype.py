@@ -42,3 +42,21 @@ def cast_floating(tree, dtype):
 def rounding_floor(dtype, factor: float = 4.0) -> float:
     """`factor` machine epsilons of `dtype`: below this a relative change is rounding."""
     return factor * float(jnp.finfo(dtype).eps)
+
+
+def traced_float(x) -> np.ndarray:
+    """A floating-point option (a tolerance, a step factor, a mesh's scale) as a 0-d
+    float64 NumPy array, cast to the computation's dtype where it is used (`like`).
+
+    Why: `eqx.filter_jit` traces array leaves and keys its cache (and the compiled
+    program's constants) on every other leaf, so a Python float is compiled into the
+    program: each new value compiled the loop again, a new `rtol` as much as a mesh
+    whose area rounded differently (`initial_mesh(unit_square(), 2000, seed=2)`: scale
+    0.0009999999999999998 against 0.001 for seeds 0, 1, 3, 4)."""
+    return np.asarray(x, dtype=np.float64)
+
+
+def like(x, y):
+    """`x` (a `traced_float` or a Python number) in `y`'s dtype: as a Python float would
+    be, weakly typed, in an operation with `y`."""
+    return jnp.asarray(x, dtype=jnp.result_type(y))

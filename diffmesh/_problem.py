@@ -14,6 +14,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from ._boundary import constrain_displacement, project_points
+from ._dtype import like, traced_float
 from ._energy._base import AbstractEnergy, autodiff_value_grad_update
 from ._flip import _count_illegal, _flip_loop
 from ._free import confine, restricted_triangles
@@ -36,8 +37,10 @@ class Problem(eqx.Module):
 
     energy: AbstractEnergy
     lift: AbstractConvexFunction
-    scale: float
-    flip_rtol: float
+    # traced, not static (`traced_float`): meshes whose areas round differently, or a
+    # new flip tolerance, reuse the compiled loop
+    scale: float = eqx.field(converter=traced_float)
+    flip_rtol: float = eqx.field(converter=traced_float)
     fix_boundary: bool = eqx.field(static=True)
     flip: str = eqx.field(static=True)
     flip_every: int = eqx.field(static=True)
@@ -108,7 +111,8 @@ class Problem(eqx.Module):
         # (CVT: 2 m_i; ODT: 2 sum |tau| / 3), so that the solver's identity start (and
         # every restart after a flip) takes a Lloyd-sized step instead of a gradient-sized
         # one, which is 1 / (2 m_i) ~ N times smaller
-        e = (self.energy(p, mesh) / self.scale).astype(y.dtype)
+        e = self.energy(p, mesh)
+        e = (e / like(self.scale, e)).astype(y.dtype)
         return jnp.where(bad | ~jnp.isfinite(e), jnp.inf, e), None
 
     def flip_all(self, mesh: Mesh):

@@ -150,7 +150,7 @@ def optimize(
 
 
 def _drive_with_progress(opt, mesh, chunk, progress, stop, saving):
-    max_steps = opt.max_steps
+    max_steps = int(opt.max_steps)
 
     def tell(phase, carry):
         # a traced index: one compiled gather for every chunk (a Python int would be a

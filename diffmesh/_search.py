@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from ._boundary import collapse_floor, feasible_steps
-from ._dtype import rounding_floor
+from ._dtype import like, rounding_floor, traced_float
 
 
 PLACE_SAFETY = 0.9
@@ -145,10 +145,11 @@ class FeasibleBacktracking(eqx.Module):
     lowers the energy at the old connectivity is accepted too.
     """
 
-    safety: float
-    min_alpha: float = 1e-6
+    # traced, not static (`traced_float`): a new value reuses the compiled loop
+    safety: float = eqx.field(converter=traced_float)
+    min_alpha: float = eqx.field(converter=traced_float, default=1e-6)
     max_halvings: int = eqx.field(static=True, default=40)
-    relaxation: float = 1.0
+    relaxation: float = eqx.field(converter=traced_float, default=1.0)
 
     def rejected(self, mesh, energy, gradient, direction) -> StepResult:
         """The result of no step: the input mesh, energy and carried vectors."""
@@ -189,7 +190,7 @@ class FeasibleBacktracking(eqx.Module):
             def pick(placed, searched):
                 return jnp.where(placing, placed, searched)
 
-        safety = pick(jnp.asarray(PLACE_SAFETY, p.dtype), self.safety)
+        safety = pick(jnp.asarray(PLACE_SAFETY, p.dtype), like(self.safety, p))
         # One vertex heading into a degenerate triangle must not stall all the others:
         # vertices of triangles that would block a step of 1/2 (a placement: of all of
         # it) are slowed, or wait.
@@ -197,7 +198,7 @@ class FeasibleBacktracking(eqx.Module):
         fraction = pick(jnp.asarray(1.0, p.dtype), 0.5)
         d, amax = hold_blocking(p, tri, d, safety, fraction, floor=collapse_floor(mesh))
         cap = safety * amax
-        alpha = jnp.minimum(pick(jnp.asarray(1.0, p.dtype), self.relaxation), cap)
+        alpha = jnp.minimum(pick(jnp.asarray(1.0, p.dtype), like(self.relaxation, p)), cap)
         go = True
         if placement is not None:
             # slowed vertices (`hold_blocking`) take their slowed step, not the target
@@ -225,7 +226,7 @@ class FeasibleBacktracking(eqx.Module):
             # a trial below min_alpha is never accepted (`ok` below): no more halvings
             # then (measured: a Lloyd direction that raised the energy at every length
             # cost 40 evaluations per try, 20 of them past min_alpha)
-            more = (it == 0) | (a >= self.min_alpha)
+            more = (it == 0) | (a >= like(self.min_alpha, a))
             worse = ((e1 > e0 + slack) | ~jnp.isfinite(e1)) & (it <= self.max_halvings) & more
             # a placement has one trial
             return go & pick(it == 0, worse)
@@ -246,7 +247,7 @@ class FeasibleBacktracking(eqx.Module):
         # L-BFGS from 300 points in a disk of radius 0.02 "accepted" such steps and
         # stalled at 0.6 degrees)
         moved = jnp.any(m.points != p)
-        ok = (e1 <= e0 + slack) & jnp.isfinite(e1) & (alpha >= self.min_alpha) & moved
+        ok = (e1 <= e0 + slack) & jnp.isfinite(e1) & (alpha >= like(self.min_alpha, alpha)) & moved
         ok = pick(go, ok)
         new = StepResult(m, n_flips, e1, g1, d1, alpha, ok)
         old = eqx.tree_at(lambda r: (r.energy, r.accepted), keep, (e0, ok))

@@ -58,7 +58,8 @@ class Solution(eqx.Module):
     `compile_time_s` (the first compiled call: compilation plus one iteration, or plus
     the first `chunk`; `None` from `Optimizer.solve`, which runs inside the caller's
     `jit`). From `optimize` the history holds NumPy arrays of length `n_steps + 1`; from
-    `Optimizer.solve` JAX arrays of length `max_steps + 1`, zero after `n_steps`.
+    `Optimizer.solve` JAX arrays of length `Optimizer.history_size` (at least
+    `max_steps + 1`), zero after `n_steps`.
     `levels` (from `generate_mesh`): one dict per level; `stages` (from `optimize` with
     `warm_start`): the warm start's and the method's steps and times; `quality` (from
     `generate_mesh`): whether the mesh meets the angle target (`generate_mesh`'s

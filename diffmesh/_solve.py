@@ -41,7 +41,7 @@ from ._boundary import (
 from ._checkpoint import checkpoints
 from ._density import Uniform
 from ._domain import Polygon
-from ._dtype import rounding_floor
+from ._dtype import like, rounding_floor, traced_float
 from ._energy._base import AbstractEnergy, CVTEnergy, ODTEnergy
 from ._energy._odt import _uses_closed_form
 from ._fast import loop_metrics
@@ -108,6 +108,22 @@ class LoopState(eqx.Module):
     targets: jax.Array | None = None
 
 
+HISTORY_MIN = 1024
+"""The smallest history buffer (`history_size`)."""
+
+
+def history_size(max_steps: int) -> int:
+    """The length of the loop's history buffers for `max_steps` iterations: the next
+    power of two above `max_steps`, at least `HISTORY_MIN`.
+
+    Why not `max_steps + 1`: the buffers' shape is compiled into the loop, and every run
+    with a new `max_steps` compiled it again. By their signatures, about 22 of the 84
+    distinct loop programs the test suite compiled differed only in `max_steps`, a
+    tolerance or the mesh's scale (all traced now). 1024 entries of each of the eight
+    keys are 64 KiB."""
+    return max(HISTORY_MIN, 1 << int(max_steps).bit_length())
+
+
 def _record(history: dict, k, values: dict) -> dict:
     """Write iteration `k`'s values (missing keys: 0) into the history buffers."""
     out = {}
@@ -128,10 +144,21 @@ class Optimizer(eqx.Module):
     problem: Problem
     method: AbstractMethod
     method_name: str = eqx.field(static=True)
-    max_steps: int = eqx.field(static=True)
-    rtol: float
-    gtol: float
-    xtol: float
+    # traced, not static: a new `max_steps` (up to `history_size - 1`) or tolerance
+    # reuses the compiled loop; on the host `int(opt.max_steps)`
+    max_steps: int = eqx.field(converter=lambda n: np.asarray(n, dtype=np.int32))
+    rtol: float = eqx.field(converter=traced_float)
+    gtol: float = eqx.field(converter=traced_float)
+    xtol: float = eqx.field(converter=traced_float)
+    history_size: int = eqx.field(static=True, default=None)
+
+    def __check_init__(self):
+        if self.history_size is None or self.history_size <= int(self.max_steps):
+            raise ValueError(
+                f"`history_size` must exceed `max_steps` ({int(self.max_steps)}), got "
+                f"{self.history_size!r}: pass `history_size(max_steps)` (as `make_optimizer` "
+                "does)."
+            )
 
     @property
     def energy(self) -> AbstractEnergy:
@@ -150,7 +177,7 @@ class Optimizer(eqx.Module):
             jnp.zeros(mesh.n_points, dtype),
             mask=self.problem.quality_mask(mesh),
         )
-        hist = {key: jnp.zeros(self.max_steps + 1, dtype=dtype) for key in HISTORY_KEYS}
+        hist = {key: jnp.zeros(self.history_size, dtype=dtype) for key in HISTORY_KEYS}
         hist = _record(
             hist,
             0,
@@ -215,8 +242,9 @@ class Optimizer(eqx.Module):
         finite = jnp.isfinite(e)
         rel = jnp.abs(c.energy - e) / jnp.maximum(jnp.abs(e), jnp.finfo(e.dtype).tiny)
         # a relative change below a few ulps is rounding (float32: 4.8e-7 > rtol's 1e-10)
-        rtol = jnp.maximum(self.rtol, rounding_floor(e.dtype))
-        converged = moved & ((rel <= rtol) | (max_disp <= self.xtol)) | (gn <= self.gtol)
+        rtol = jnp.maximum(like(self.rtol, e), rounding_floor(e.dtype))
+        gtol = like(self.gtol, gn)
+        converged = moved & ((rel <= rtol) | (max_disp <= like(self.xtol, max_disp))) | (gn <= gtol)
         stuck = jnp.where(moved | (n_flips > 0), 0, c.stuck + 1)
         # a step cut below 1e-6 by the validity limit makes no real progress
         tiny = (alpha < 1e-6) & (n_flips == 0)
@@ -224,7 +252,7 @@ class Optimizer(eqx.Module):
         converged = converged & ~tiny
         # a small energy change from a step that backtracking cut short is no sign of
         # convergence: the relative-change test counts for (nearly) full steps only
-        converged = converged & ((alpha >= 0.5) | (gn <= self.gtol))
+        converged = converged & ((alpha >= 0.5) | (gn <= gtol))
         stalled = stuck >= self.method.stall_patience
         k1 = c.k + 1
         hist = _record(
@@ -276,7 +304,8 @@ class Optimizer(eqx.Module):
 
     def solve(self, mesh: Mesh) -> Solution:
         """`init` then `run` to the end, as a `Solution` (history buffers of length
-        `max_steps + 1`; no timings). Pure: usable under `jit` and `vmap`."""
+        `history_size`, zero after `n_steps`; no timings). Pure: usable under `jit` and
+        `vmap`."""
         c = self.run(self.init(mesh), self.max_steps)
         return Solution(mesh=c.mesh, result=c.result, n_steps=c.k, history=c.history)
 
@@ -541,6 +570,7 @@ def make_optimizer(
         rtol=options.rtol,
         gtol=options.gtol,
         xtol=options.xtol,
+        history_size=history_size(options.max_steps),
     )
 
 
@@ -1033,7 +1063,7 @@ def drive(
         chunk = ck.every
     if reorder is None:
         reorder = opt.energy.order_invariant
-    max_steps = opt.max_steps
+    max_steps = int(opt.max_steps)
     # without a chunk the first call is one iteration, so that `compile_time_s` is the
     # compilation plus one iteration rather than the whole run
     first = 1

@@ -105,7 +105,11 @@ def test_loop_state_is_typed_and_solve_returns_a_solution(mesh):
     assert isinstance(plain.method, dm.internal.Minimiser)
     sol = eqx.filter_jit(opt.solve)(mesh)
     assert isinstance(sol, dm.Solution) and int(sol.n_steps) == 4
-    assert sol.history["energy"].shape == (5,)
+    # buffers of `history_size` (one compiled loop for every max_steps below it), filled
+    # through iteration n_steps and zero after
+    energy = np.asarray(sol.history["energy"])
+    assert energy.shape == (opt.history_size,) and opt.history_size >= 5
+    assert np.all(energy[:5] > 0) and np.all(energy[5:] == 0)
     assert dm.Result(int(sol.result)).message
 
 

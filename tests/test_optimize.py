@@ -236,6 +236,39 @@ def test_chunks_compile_once_and_match_one_call(square_mesh):
     assert seen == [4, 8, 12]
 
 
+def test_step_counts_tolerances_and_rounded_areas_reuse_the_compiled_loop(square_mesh):
+    # seed 3's area rounds to another scale (2|Omega|/N) than seed 0's: with the scale a
+    # Python float (static) this was a second compilation of the same loop
+    other = dm.initial_mesh(dm.unit_square(), 300, kind="random", seed=3)
+    runs = [
+        (square_mesh, dict(max_steps=12)),
+        (square_mesh, dict(max_steps=7, rtol=1e-9, gtol=1e-12, xtol=1e-14, safety=0.8)),
+        (other, dict(max_steps=300, relaxation=1.5)),
+    ]
+    opts = [dm.make_optimizer(m, "odt", domain=dm.unit_square(), **kw) for m, kw in runs]
+    assert len({float(o.problem.scale) for o in opts}) == 2
+    assert len({o.history_size for o in opts}) == 1
+
+    @eqx.filter_jit
+    @eqx.debug.assert_max_traces(max_traces=1)
+    def run(opt, carry, stop):
+        return opt.run(carry, stop)
+
+    for (mesh, kw), opt in zip(runs, opts, strict=True):
+        carry = run(opt, opt.init(mesh), jnp.int32(10_000))
+        # the traced max_steps ends the loop where the static one did
+        assert bool(carry.done)
+        assert int(carry.k) == kw["max_steps"] or int(carry.result) != dm.Result.MAX_STEPS_REACHED
+        assert int(carry.k) <= kw["max_steps"]
+    # the traced relaxation is the one used: the second step (the first is cut by the
+    # validity limit) is over-relaxed by 1.5, or not at all
+    plain = eqx.tree_at(lambda o: o.method.search.relaxation, opts[2], np.float64(1.0))
+    a = run(opts[2], opts[2].init(other), jnp.int32(3))
+    b = run(plain, plain.init(other), jnp.int32(3))
+    assert float(a.history["step_size"][2]) == 1.5
+    assert float(b.history["step_size"][2]) == 1.0
+
+
 def test_vmap_over_meshes_equals_loop():
     meshes = [dm.initial_mesh(dm.unit_square(), 120, kind="jittered", seed=s) for s in range(3)]
     opt = dm.make_optimizer(meshes[0], "odt", max_steps=15)
