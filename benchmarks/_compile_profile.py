@@ -4,7 +4,9 @@ Loaded with `-p _compile_profile` (this folder on `PYTHONPATH`), in the controll
 every xdist worker. It listens to `jax.monitoring`'s duration events (XLA's backend
 compile, which includes a persistent-cache read; tracing; lowering to MLIR) and its
 persistent-cache hits, adds them to the test that is running, and writes one JSON file
-per process into `$COMPILE_PROFILE_OUT` at the end of the session.
+per process into `$COMPILE_PROFILE_OUT` at the end of the session: `tests`, the events
+of each test, and `programs`, XLA's compile seconds and count per program name (`jit(_jit_run)`,
+the optimisation loop; `jit(__call__)`, an energy; ...).
 """
 
 from __future__ import annotations
@@ -20,12 +22,17 @@ from jax import monitoring
 
 _current = {"test": "<outside tests>"}
 _totals: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+_programs: collections.Counter = collections.Counter()
+COMPILE = "/jax/core/compile/backend_compile_duration"
 
 
-def _on_duration(event: str, seconds: float, **_) -> None:
+def _on_duration(event: str, seconds: float, fun_name: str = "?", **_) -> None:
     totals = _totals[_current["test"]]
     totals[event + ":s"] += seconds
     totals[event + ":n"] += 1
+    if event == COMPILE:
+        _programs[fun_name + ":s"] += seconds
+        _programs[fun_name + ":n"] += 1
 
 
 def _on_event(event: str, **_) -> None:
@@ -51,5 +58,5 @@ def pytest_sessionfinish(session):
     folder = os.environ["COMPILE_PROFILE_OUT"]
     os.makedirs(folder, exist_ok=True)
     worker = os.environ.get("PYTEST_XDIST_WORKER", "controller")
-    doc = {test: dict(c) for test, c in _totals.items()}
+    doc = dict(tests={test: dict(c) for test, c in _totals.items()}, programs=dict(_programs))
     write_text_atomic(os.path.join(folder, f"{worker}.json"), json.dumps(doc))

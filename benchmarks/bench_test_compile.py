@@ -82,9 +82,12 @@ def measure(extra: list[str]) -> dict:
         )
         wall = time.perf_counter() - t0
         per_test: dict[str, collections.Counter] = {}
+        programs: collections.Counter = collections.Counter()
         for f in sorted(Path(tmp, "profile").glob("*.json")):
-            for test, c in json.loads(f.read_text()).items():
+            doc = json.loads(f.read_text())
+            for test, c in doc["tests"].items():
                 per_test.setdefault(test, collections.Counter()).update(c)
+            programs.update(doc["programs"])
     lines = [ln for ln in proc.stdout.splitlines() if SUMMARY.match(ln)]
     modules = collections.defaultdict(list)
     for test, c in per_test.items():
@@ -100,7 +103,19 @@ def measure(extra: list[str]) -> dict:
         total=_row("all", list(per_test.values())),
         modules=by_module,
         top_tests=tests[:TOP],
+        programs=_programs(programs),
     )
+
+
+def _programs(programs: collections.Counter) -> list[dict]:
+    """Compile seconds and compilations (persistent-cache reads included) per program
+    name, longest first."""
+    names = {k.rsplit(":", 1)[0] for k in programs}
+    rows = [
+        dict(name=n, compile_s=round(programs[n + ":s"], 1), compiles=int(programs[n + ":n"]))
+        for n in names
+    ]
+    return sorted(rows, key=lambda r: -r["compile_s"])[:TOP]
 
 
 def table(doc: dict) -> str:
@@ -134,6 +149,17 @@ def table(doc: dict) -> str:
             f"| {sum(r['trace_s'] + r['lower_s'] for r in rest):.0f} "
             f"| {sum(r['wall_s'] for r in rest):.0f} |"
         )
+    if "programs" in run:
+        lines += [
+            "",
+            "The programs that compile longest, by name (compilations count the "
+            "persistent-cache reads):",
+            "",
+            "| program | compile (s) | compilations |",
+            "|---|---|---|",
+        ]
+        for r in run["programs"]:
+            lines.append(f"| `{r['name']}` | {r['compile_s']:.0f} | {r['compiles']:,} |")
     lines += ["", "The tests that compile longest:", "", "| test | compile (s) | programs |"]
     lines.append("|---|---|---|")
     for r in run["top_tests"]:
