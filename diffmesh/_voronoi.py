@@ -209,8 +209,13 @@ def voronoi_cells(
     a = pts[other_vertex(t_first, 1)]  # outgoing boundary edge v -> a
     b = pts[other_vertex(t_last, 2)]  # incoming boundary edge b -> v
     span = jnp.max(edges.reshape(-1, 2), axis=0) - jnp.min(edges.reshape(-1, 2), axis=0)
-    far = 4.0 * (
-        jnp.linalg.norm(span) + jnp.max(jnp.abs(pts - jnp.mean(pts, axis=0, keepdims=True)))
+    # no gradient: the clipped cell does not depend on how far out the rays' ends lie.
+    # Differentiated, the max's ties (a whole side of hull sites at one |x - mean|) are
+    # found by comparing a recomputed operand with the max; a compiler that fuses the
+    # recomputation differently (XLA CPU at optimisation level 0) finds none, and the
+    # tie count 0 made 0/0 = NaN in every hull site's gradient row
+    far = jax.lax.stop_gradient(
+        4.0 * (jnp.linalg.norm(span) + jnp.max(jnp.abs(pts - jnp.mean(pts, axis=0, keepdims=True))))
     )
     d1 = a - pts
     n1 = jnp.stack([d1[:, 1], -d1[:, 0]], axis=1)

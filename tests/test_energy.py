@@ -326,6 +326,36 @@ def test_cvt_check_grads(order):
     )
 
 
+_FUSED_ELSEWHERE = """
+import jax, numpy as np, diffmesh as dm
+mesh = dm.initial_mesh(dm.unit_square(), 40, kind="jittered", seed=3)
+energy = dm.CVTEnergy(domain=dm.unit_square(), algorithm="polygon")
+g = np.asarray(jax.jit(jax.grad(energy))(mesh.points, mesh))
+ref = np.asarray(energy.gradient(mesh))
+print(int(np.isnan(g).any(axis=1).sum()), float(np.abs(g - ref).max() / np.abs(ref).max()))
+"""
+
+
+def test_polygon_cvt_gradient_stays_finite_when_xla_fuses_it_differently():
+    """The polygon algorithm's gradient, compiled by XLA CPU at optimisation level 0
+    (other fusions, as another backend's compiler might choose), is finite and is the
+    seed's $2 m_i (p_i - c_i)$. It was NaN in the rows of a whole side of hull sites: the
+    derivative of the rays' length went through a max whose ties the recompiled
+    comparison no longer found."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS="--xla_backend_optimization_level=0")
+    out = subprocess.run(
+        [sys.executable, "-c", _FUSED_ELSEWHERE], env=env, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    nan_rows, err = out.stdout.split()
+    assert int(nan_rows) == 0
+    assert float(err) <= 1e-10
+
+
 LINEAR = dm.DensityFunction(lambda x: 1.0 + x[0] + 2.0 * x[1])  # rho |x - p|^2 is cubic
 
 
