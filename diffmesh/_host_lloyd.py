@@ -250,7 +250,8 @@ def _clipped_pieces(points, tri, cc, edges):
         e = b - a
         su = e[0] * (U[..., 1] - a[1]) - e[1] * (U[..., 0] - a[0])
         sw = e[0] * (W[..., 1] - a[1]) - e[1] * (W[..., 0] - a[0])
-        uin, win = (su >= 0)[..., None], (sw >= 0)[..., None]
+        tol = 1e-12 * (e[0] * e[0] + e[1] * e[1])  # as `_voronoi._clip_segments`
+        uin, win = (su >= -tol)[..., None], (sw >= -tol)[..., None]
         t = su / np.where(uin[..., 0] != win[..., 0], su - sw, 1.0)
         H = U + t[..., None] * (W - U)
         leave, enter = uin & ~win, ~uin & win

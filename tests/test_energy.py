@@ -333,6 +333,11 @@ energy = dm.CVTEnergy(domain=dm.unit_square(), algorithm="polygon")
 g = np.asarray(jax.jit(jax.grad(energy))(mesh.points, mesh))
 ref = np.asarray(energy.gradient(mesh))
 print(int(np.isnan(g).any(axis=1).sum()), float(np.abs(g - ref).max() / np.abs(ref).max()))
+t = np.linspace(0, 2 * np.pi, 7)[:-1]
+hexagon = dm.Polygon(np.stack([np.cos(t), np.sin(t)], 1))
+mesh = dm.initial_mesh(hexagon, 600, seed=3)
+_, mass, _, _ = dm.CVTEnergy(domain=hexagon, algorithm="fan").terms(mesh.points, mesh)
+print(abs(float(mass.sum()) - 1.5 * 3**0.5) / (1.5 * 3**0.5))
 """
 
 
@@ -341,7 +346,9 @@ def test_polygon_cvt_gradient_stays_finite_when_xla_fuses_it_differently():
     (other fusions, as another backend's compiler might choose), is finite and is the
     seed's $2 m_i (p_i - c_i)$. It was NaN in the rows of a whole side of hull sites: the
     derivative of the rays' length went through a max whose ties the recompiled
-    comparison no longer found."""
+    comparison no longer found. And the fan's cells on a hexagon partition it (their
+    masses sum to its area $3\\sqrt3/2$); a boundary vertex's cell lost 8.6e-5 of mass
+    when its side test, computed twice, came out with two signs."""
     import os
     import subprocess
     import sys
@@ -351,9 +358,10 @@ def test_polygon_cvt_gradient_stays_finite_when_xla_fuses_it_differently():
         [sys.executable, "-c", _FUSED_ELSEWHERE], env=env, capture_output=True, text=True
     )
     assert out.returncode == 0, out.stderr[-2000:]
-    nan_rows, err = out.stdout.split()
+    nan_rows, err, mass_err = out.stdout.split()
     assert int(nan_rows) == 0
     assert float(err) <= 1e-10
+    assert float(mass_err) <= 1e-12
 
 
 LINEAR = dm.DensityFunction(lambda x: 1.0 + x[0] + 2.0 * x[1])  # rho |x - p|^2 is cubic
