@@ -26,6 +26,7 @@ from ._domain import Polygon
 from ._initial import triangle_output
 from ._mesh import Mesh
 from ._metrics import host_min_angle
+from ._voronoi import CLIP_SIDE_TOL
 
 
 __all__ = ["cell_moments", "host_cvt_evaluation", "host_delaunay", "host_lloyd", "retriangulated"]
@@ -250,7 +251,7 @@ def _clipped_pieces(points, tri, cc, edges):
         e = b - a
         su = e[0] * (U[..., 1] - a[1]) - e[1] * (U[..., 0] - a[0])
         sw = e[0] * (W[..., 1] - a[1]) - e[1] * (W[..., 0] - a[0])
-        tol = 1e-12 * (e[0] * e[0] + e[1] * e[1])  # as `_voronoi._clip_segments`
+        tol = CLIP_SIDE_TOL * (e[0] * e[0] + e[1] * e[1])  # as `_voronoi._clip_segments`
         uin, win = (su >= -tol)[..., None], (sw >= -tol)[..., None]
         t = su / np.where(uin[..., 0] != win[..., 0], su - sw, 1.0)
         H = U + t[..., None] * (W - U)

@@ -150,10 +150,10 @@ class Optimizer(eqx.Module):
     rtol: float = eqx.field(converter=traced_float)
     gtol: float = eqx.field(converter=traced_float)
     xtol: float = eqx.field(converter=traced_float)
-    history_size: int = eqx.field(static=True, default=None)
+    history_size: int = eqx.field(static=True)
 
     def __check_init__(self):
-        if self.history_size is None or self.history_size <= int(self.max_steps):
+        if self.history_size <= int(self.max_steps):
             raise ValueError(
                 f"`history_size` must exceed `max_steps` ({int(self.max_steps)}), got "
                 f"{self.history_size!r}: pass `history_size(max_steps)` (as `make_optimizer` "

@@ -314,6 +314,11 @@ def _triangle_moments(a, b, c, rho, quad_degree):
     )
 
 
+CLIP_SIDE_TOL = 1e-12
+"""Edge lengths outside a half-plane within which a point counts as inside it
+(`_clip_segments`, and its host mirror in `_host_lloyd`)."""
+
+
 def _clip_segments(ux, uy, wx, wy, a, b, slot: int | None = None):
     """Clip closed chains of segments `(u -> w)` (one chain per row of the leading axes,
     segments on the last axis) to the half-plane left of the line `a -> b`.
@@ -330,12 +335,12 @@ def _clip_segments(ux, uy, wx, wy, a, b, slot: int | None = None):
     ex, ey = b[0] - a[0], b[1] - a[1]
     su = ex * (uy - a[1]) - ey * (ux - a[0])
     sw = ex * (wy - a[1]) - ey * (wx - a[0])
-    # a point within 1e-12 edge lengths outside counts as inside. A boundary vertex's
+    # a point within CLIP_SIDE_TOL edge lengths outside counts as inside. A boundary vertex's
     # side is +-1e-17 and is computed twice, as the end of one segment and the start of
     # the next; when the two are fused differently (XLA CPU at optimisation level 0) the
     # exact `>= 0` split them, the chain left the half-plane without re-entering, and
     # a cell lost mass (a hexagon: 8.6e-5 of one vertex's 9.2e-4)
-    tol = 1e-12 * (ex * ex + ey * ey)
+    tol = CLIP_SIDE_TOL * (ex * ex + ey * ey)
     uin, win = su >= -tol, sw >= -tol
     crosses = uin != win
     t = su / jnp.where(crosses, su - sw, 1.0)
