@@ -72,16 +72,34 @@ import gc  # noqa: E402
 import pytest  # noqa: E402
 
 
+_RSS_BUDGET_BYTES = 3 * 1024**3
+
+
+def _resident_bytes() -> int:
+    """This process's resident set size (Linux; 0 where /proc is missing)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _free_compiled_programs():
-    """Drop JAX's compiled programs after each test module.
+    """Drop JAX's compiled programs after a test module that leaves the process over
+    3 GiB resident.
 
-    The whole suite compiles several thousand programs in one process; keeping them all
-    alive grew the process until XLA's compiler crashed late in the run.
+    The suite compiles several thousand programs; keeping them all alive grows each
+    worker without bound. Dropping them after every module instead (until 2026-12-23)
+    made later modules trace, lower and read from the persistent cache again what
+    earlier ones had compiled: 8 loop-heavy modules (test_methods, test_robust,
+    test_optimize, ...) took 363 s cold that way and 325 s keeping the programs, with a
+    peak resident set of 1.7 GB against 2.3 GB per worker.
     """
     yield
-    jax.clear_caches()
-    gc.collect()
+    if _resident_bytes() > _RSS_BUDGET_BYTES:
+        jax.clear_caches()
+        gc.collect()
 
 
 _MAPS = "/proc/self/maps"
