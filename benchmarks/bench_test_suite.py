@@ -30,6 +30,14 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "test_suite.json"
+# runs pytest as its child and prints the peak resident set of its largest descendant
+# (the controller or an xdist worker; Linux's RUSAGE_CHILDREN ru_maxrss, in KiB)
+WRAP = (
+    "import resource, subprocess, sys; "
+    "rc = subprocess.run(sys.argv[1:]).returncode; "
+    "print('PEAK_RSS_KIB', resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, "
+    "file=sys.stderr); sys.exit(rc)"
+)
 SUMMARY = re.compile(r"^(?:=+ )?(.*\d+ (?:passed|failed|error).*) in ([0-9.]+)s")
 
 
@@ -37,7 +45,18 @@ def run_suite(cache: str, extra: list[str]) -> dict:
     env = dict(os.environ, DIFFMESH_TEST_JAX_CACHE=cache)
     t0 = time.perf_counter()
     proc = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *extra],
+        [
+            sys.executable,
+            "-c",
+            WRAP,
+            sys.executable,
+            "-m",
+            "pytest",
+            "-q",
+            "-p",
+            "no:cacheprovider",
+            *extra,
+        ],
         cwd=ROOT,
         env=env,
         capture_output=True,
@@ -46,6 +65,7 @@ def run_suite(cache: str, extra: list[str]) -> dict:
     wall = time.perf_counter() - t0
     lines = [ln for ln in proc.stdout.splitlines() if SUMMARY.match(ln)]
     summary = SUMMARY.match(lines[-1]).group(1) if lines else "no summary line"
+    peak = re.findall(r"^PEAK_RSS_KIB (\d+)$", proc.stderr, re.M)
     counts = {k: int(v) for v, k in re.findall(r"(\d+) (passed|failed|error|deselected)", summary)}
     return {
         "wall_s": round(wall, 1),
@@ -54,18 +74,20 @@ def run_suite(cache: str, extra: list[str]) -> dict:
         **counts,
         "failures": [ln for ln in proc.stdout.splitlines() if ln.startswith(("FAILED", "ERROR"))],
         "cache_files": sum(1 for _ in Path(cache).iterdir()) if Path(cache).is_dir() else 0,
+        "peak_rss_mib": round(int(peak[-1]) / 1024) if peak else None,
     }
 
 
 def table(doc: dict) -> str:
     rows = [
-        "| cache | wall (s) | passed | failed | exit code | cache files after |",
-        "|---|---|---|---|---|---|",
+        "| cache | wall (s) | passed | failed | exit code | cache files after "
+        "| peak RSS of one process (MiB) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in doc["runs"]:
         rows.append(
             f"| {r['cache']} | {r['wall_s']:.0f} | {r.get('passed', 0)} | {r.get('failed', 0)} "
-            f"| {r['exit_code']} | {r['cache_files']} |"
+            f"| {r['exit_code']} | {r['cache_files']} | {r.get('peak_rss_mib') or '-'} |"
         )
     head = (
         f"`python -m pytest` at commit {doc['commit']}, {doc['date']}, on {doc['machine']} "
