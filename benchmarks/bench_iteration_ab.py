@@ -83,10 +83,17 @@ print(json.dumps(dict(source=dm.__file__, methods=out)))
 def table(doc: dict) -> str:
     meta = doc["meta"]
     codes = list(dict.fromkeys(r["code"] for r in doc["rows"]))
+    methods = [tuple(m) for m in meta.get("methods", METHODS)]
     lines = [
         measured_on(meta)
         + f", `python benchmarks/bench_iteration_ab.py --sizes {' '.join(map(str, meta['sizes']))}"
         + f" --steps {meta['steps']} --chunks {meta['chunks']} --repeats {meta['repeats']}"
+        + (
+            ""
+            if methods == list(METHODS)
+            else " --methods " + " ".join(f"{e}:{m}" for e, m in methods)
+        )
+        + ("" if meta.get("tag", "iteration_ab") == "iteration_ab" else f" --tag {meta['tag']}")
         + extra_flags(meta)
         + "`; median ms per iteration over every chunk of every repeat (all chunks in the "
         "file).",
@@ -96,7 +103,7 @@ def table(doc: dict) -> str:
     ]
     by = {(r["n"], r["energy"], r["method"], r["code"]): r for r in doc["rows"]}
     for n in meta["sizes"]:
-        for energy, method in METHODS:
+        for energy, method in methods:
             cells = [by[(n, energy, method, c)]["median_ms"] for c in codes]
             ratio = cells[0] / cells[-1]
             lines.append(
@@ -116,10 +123,26 @@ def main() -> None:
     ap.add_argument("--readme", action="store_true", help="write the README table too")
     ap.add_argument("--table", action="store_true", help="only re-render the saved table")
     ap.add_argument("--extra", action="append", default=[], help="LABEL=PATH: older code")
+    ap.add_argument(
+        "--methods", nargs="+", default=None, help="ENERGY:METHOD pairs (default: all four)"
+    )
+    ap.add_argument(
+        "--tag", default="iteration_ab", help="results/TAG.json and the README section TAG"
+    )
     args = ap.parse_args()
+    results = RESULTS.with_name(f"{args.tag}.json")
     if args.table:
-        print(table(json.loads(RESULTS.read_text())))
+        print(table(json.loads(results.read_text())))
         return
+    methods = METHODS
+    if args.methods:
+        pairs = [m.split(":", 1) for m in args.methods]
+        bad = [m for m, p in zip(args.methods, pairs, strict=True) if tuple(p) not in METHODS]
+        if bad:
+            raise SystemExit(
+                f"--methods {bad}: each must be one of {[':'.join(m) for m in METHODS]}"
+            )
+        methods = tuple(tuple(p) for p in pairs)
     if not args.extra:
         raise SystemExit('`--extra "LABEL=PATH"`: the older code to compare against')
 
@@ -146,7 +169,7 @@ def main() -> None:
                             str(n),
                             str(args.steps),
                             str(args.chunks),
-                            json.dumps(METHODS),
+                            json.dumps(methods),
                         ],
                         capture_output=True,
                         text=True,
@@ -181,8 +204,10 @@ def main() -> None:
         chunks=args.chunks,
         repeats=args.repeats,
         extra=args.extra,
+        methods=methods,
+        tag=args.tag,
     )
-    save(RESULTS, dict(meta=meta, rows=rows), "iteration_ab", table, args.readme)
+    save(results, dict(meta=meta, rows=rows), args.tag, table, args.readme)
 
 
 if __name__ == "__main__":
