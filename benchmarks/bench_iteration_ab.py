@@ -68,7 +68,7 @@ for energy, method in methods:
     carry = _solve._jit_run(opt, carry, np.int32(steps))
     jax.block_until_ready(carry.k)
     ms = []
-    for c in range(chunks):
+    for _ in range(chunks):
         k0 = int(carry.k)
         t0 = time.perf_counter()
         carry = _solve._jit_run(opt, carry, np.int32(k0 + steps))

@@ -84,6 +84,12 @@ def _resident_bytes() -> int:
         return 0
 
 
+def _drop_compiled_programs() -> None:
+    """Drop JAX's compiled programs (and its tracing caches) and free them now."""
+    jax.clear_caches()
+    gc.collect()
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _free_compiled_programs():
     """Drop JAX's compiled programs after a test module that leaves the process over
@@ -98,8 +104,7 @@ def _free_compiled_programs():
     """
     yield
     if _resident_bytes() > _RSS_BUDGET_BYTES:
-        jax.clear_caches()
-        gc.collect()
+        _drop_compiled_programs()
 
 
 _MAPS = "/proc/self/maps"
@@ -121,5 +126,4 @@ def _free_compiled_programs_when_maps_run_high():
     with open(_MAPS, "rb") as f:
         n = sum(1 for _ in f)
     if n > _MAP_BUDGET:
-        jax.clear_caches()
-        gc.collect()
+        _drop_compiled_programs()
