@@ -41,8 +41,8 @@ def merged(path: str, meta: dict, rows: list, key) -> dict:
 
 
 def run_meta(**extra) -> dict:
-    """What a run is measured on (date, processor, CPU count, the short commit), with
-    `extra` (the script's own arguments)."""
+    """What a run is measured on (date, processor, CPU count, the short commit, the
+    `XLA_FLAGS` in force), with `extra` (the script's own arguments)."""
     import platform
     import subprocess
     import time
@@ -58,6 +58,10 @@ def run_meta(**extra) -> dict:
         machine=platform.processor() or platform.machine(),
         cpus=os.cpu_count(),
         commit=commit,
+        # `import diffmesh` adds a compiler flag (diffmesh/_compiler.py) unless opted out;
+        # child processes inherit both variables
+        xla_flags=os.environ.get("XLA_FLAGS", ""),
+        diffmesh_xla_defaults=os.environ.get("DIFFMESH_XLA_DEFAULTS", "on"),
         **extra,
     )
 

@@ -2,7 +2,8 @@
 
 Importing diffmesh turns on 64-bit floats in JAX (set ``jax.config.update(
 "jax_enable_x64", False)`` afterwards to work in float32; every function follows the dtype
-of the mesh points).
+of the mesh points), and adds one XLA CPU compiler flag, the elemental fusion emitter, which
+halves compile times (`diffmesh.xla_defaults()`; opt out with `DIFFMESH_XLA_DEFAULTS=0`).
 
 This namespace lists what a user calls. Kernels, reference oracles and the loop's pieces
 are in `diffmesh.internal` (no stability promise).
@@ -14,6 +15,12 @@ import jax as _jax
 
 
 _jax.config.update("jax_enable_x64", True)
+
+# before any module below creates an array (XLA reads XLA_FLAGS at the first backend)
+from ._compiler import apply_xla_defaults as _apply_xla_defaults, xla_defaults as xla_defaults
+
+
+_apply_xla_defaults()
 
 from . import internal as internal, io as io
 from ._angles import improve_angles as improve_angles

@@ -1,0 +1,74 @@
+"""The XLA CPU flag `import diffmesh` adds (diffmesh/_compiler.py): when, and when not."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+
+import diffmesh as dm
+from diffmesh import _compiler
+
+
+FLAG = _compiler.FUSION_EMITTER_FLAG
+PROBE = (
+    "import json, os, diffmesh as dm, jax.numpy as jnp; jnp.ones(2).block_until_ready(); "
+    "print(json.dumps([dm.xla_defaults(), os.environ.get('XLA_FLAGS', '')]))"
+)
+
+
+def _fresh_import(**env) -> tuple[dict, str]:
+    base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "DIFFMESH_XLA_DEFAULTS")}
+    out = subprocess.run(
+        [sys.executable, "-c", PROBE],
+        env={**base, **env},
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    status, flags = json.loads(out.strip().splitlines()[-1])
+    return status, flags
+
+
+def test_a_fresh_process_gets_the_flag_and_the_opt_out_keeps_it_away():
+    status, flags = _fresh_import()
+    assert status["applied"] and status["reason"] == "added"
+    assert flags.split() == [FLAG]
+    status, flags = _fresh_import(DIFFMESH_XLA_DEFAULTS="off")
+    assert not status["applied"] and status["reason"] == "opted out"
+    assert flags == ""
+    # the user's own flags are kept, and their own choice of this flag wins
+    status, flags = _fresh_import(XLA_FLAGS="--xla_cpu_enable_fast_math=false")
+    assert flags.split() == ["--xla_cpu_enable_fast_math=false", FLAG]
+    status, flags = _fresh_import(XLA_FLAGS="--xla_cpu_use_fusion_emitters=true")
+    assert status["reason"] == "already in XLA_FLAGS"
+    assert flags == "--xla_cpu_use_fusion_emitters=true"
+
+
+def test_this_process_runs_with_the_flag():
+    # the suite runs what users run: the flag is in force in every worker (set at this
+    # worker's import of diffmesh, or inherited from the controller's)
+    if os.environ.get("DIFFMESH_XLA_DEFAULTS", "").lower() in ("0", "off", "false", "no"):
+        assert FLAG not in dm.xla_defaults()["xla_flags"]
+    else:
+        assert "xla_cpu_use_fusion_emitters" in dm.xla_defaults()["xla_flags"]
+
+
+def test_no_flag_once_a_backend_exists_or_for_an_old_jaxlib(monkeypatch):
+    jax.devices()  # a backend now exists: XLA has read its flags
+    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    status = _compiler.apply_xla_defaults(env)
+    assert status == dict(flag=FLAG, applied=False, reason="backend already initialised")
+    assert env == {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+
+    monkeypatch.setattr(_compiler, "_backends_initialised", lambda: False)
+    monkeypatch.setattr(_compiler, "_jaxlib_version", lambda: (0, 4))
+    env = {}
+    assert _compiler.apply_xla_defaults(env)["reason"] == "jaxlib too old"
+    assert env == {}
+    monkeypatch.setattr(_compiler, "_jaxlib_version", lambda: (0, 5))
+    assert _compiler.apply_xla_defaults(env)["applied"]
+    assert env == {"XLA_FLAGS": FLAG}
+    # a dict environment is not the process's: what `import diffmesh` did is unchanged
+    assert dm.xla_defaults()["reason"] != "jaxlib too old"
