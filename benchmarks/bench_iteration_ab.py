@@ -1,5 +1,7 @@
 """Benchmark: milliseconds per iteration of the compiled loop, this commit against older
-code (`--extra "LABEL=PATH"`, a worktree of an older commit first on `PYTHONPATH`), each
+code (`--extra "LABEL=PATH"`, a worktree of an older commit first on `PYTHONPATH`) or
+against this commit under another environment (`--env "LABEL=VAR=VALUE"`, e.g.
+`DIFFMESH_XLA_DEFAULTS=0`: without the compiler flag `import diffmesh` adds), each
 variant in a fresh process, alternating, in the same run.
 
 For each N: one random mesh of the unit square (`dm.initial_mesh(kind="random",
@@ -17,6 +19,8 @@ in a comparison) can cost per iteration while leaving every result bit-identical
 measures it against the code before, on the same machine in the same hour.
 
 Run:  python benchmarks/bench_iteration_ab.py --sizes 10000 100000 --extra "before=/tmp/wt"
+      python benchmarks/bench_iteration_ab.py --env "no flag=DIFFMESH_XLA_DEFAULTS=0" \
+          --tag iteration_xla
 Writes benchmarks/results/iteration_ab.json.
 """
 
@@ -53,6 +57,11 @@ import jax, numpy as np
 import diffmesh as dm
 from diffmesh import _solve
 
+compiled = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, secs, **_: compiled.append(secs)
+    if event == "/jax/core/compile/backend_compile_duration" else None
+)
 n, steps, chunks = (int(a) for a in sys.argv[1:4])
 methods = json.loads(sys.argv[4])
 domain = dm.unit_square()
@@ -64,9 +73,11 @@ for energy, method in methods:
     carry = _solve._jit_init(
         opt, mesh, _solve._host_evaluation(opt, mesh), _solve._host_targets(opt, mesh)
     )
-    # the first chunk compiles (or reads the cache) and is not timed
+    # the first chunk compiles (or reads the cache) and is not timed; XLA's seconds in it
+    compiled.clear()
     carry = _solve._jit_run(opt, carry, np.int32(steps))
     jax.block_until_ready(carry.k)
+    compile_s = sum(compiled)
     ms = []
     for _ in range(chunks):
         k0 = int(carry.k)
@@ -75,15 +86,23 @@ for energy, method in methods:
         k1 = int(jax.block_until_ready(carry.k))
         if k1 > k0:
             ms.append(1e3 * (time.perf_counter() - t0) / (k1 - k0))
-    out.append(dict(energy=energy, method=method, ms=ms, steps=int(carry.k)))
-print(json.dumps(dict(source=dm.__file__, methods=out)))
+    out.append(dict(energy=energy, method=method, ms=ms, steps=int(carry.k), compile_s=compile_s))
+xla = dm.xla_defaults() if hasattr(dm, "xla_defaults") else None
+print(json.dumps(dict(source=dm.__file__, methods=out, xla=xla)))
 """
+
+
+def _rounded(v):
+    return None if v is None else round(v, 3)
 
 
 def table(doc: dict) -> str:
     meta = doc["meta"]
     codes = list(dict.fromkeys(r["code"] for r in doc["rows"]))
     methods = [tuple(m) for m in meta.get("methods", METHODS)]
+    by = {(r["n"], r["energy"], r["method"], r["code"]): r for r in doc["rows"]}
+    # XLA's seconds compiling the loop, first repeat (files written before 2026-12-23 lack it)
+    with_compile = any(r.get("compile_s") is not None for r in doc["rows"])
     lines = [
         measured_on(meta)
         + f", `python benchmarks/bench_iteration_ab.py --sizes {' '.join(map(str, meta['sizes']))}"
@@ -95,21 +114,37 @@ def table(doc: dict) -> str:
         )
         + ("" if meta.get("tag", "iteration_ab") == "iteration_ab" else f" --tag {meta['tag']}")
         + extra_flags(meta)
+        + "".join(f' --env "{e}"' for e in meta.get("env") or ())
         + "`; median ms per iteration over every chunk of every repeat (all chunks in the "
-        "file).",
+        "file)"
+        + (
+            "; compile s: XLA's seconds in the loop's first call, first repeat."
+            if with_compile
+            else "."
+        ),
         "",
-        "| N | method | " + " | ".join(codes) + " | ratio (this commit ÷ " + codes[-1] + ") |",
-        "|---|---|" + "---|" * len(codes) + "---|",
+        "| N | method | "
+        + " | ".join(codes)
+        + " | ratio (this commit ÷ "
+        + codes[-1]
+        + ") |"
+        + "".join(f" compile s, {c} |" for c in codes if with_compile),
+        "|---|---|" + "---|" * (len(codes) + 1) + "---|" * (len(codes) if with_compile else 0),
     ]
-    by = {(r["n"], r["energy"], r["method"], r["code"]): r for r in doc["rows"]}
     for n in meta["sizes"]:
         for energy, method in methods:
-            cells = [by[(n, energy, method, c)]["median_ms"] for c in codes]
+            rows = [by[(n, energy, method, c)] for c in codes]
+            cells = [r["median_ms"] for r in rows]
             ratio = cells[0] / cells[-1]
             lines.append(
                 f"| {n:,} | {method} ({energy}) | "
                 + " | ".join(f"{v:.2f}" for v in cells)
                 + f" | {ratio:.3f} |"
+                + "".join(
+                    f" {r['compile_s']:.2f} |" if r.get("compile_s") is not None else " – |"
+                    for r in rows
+                    if with_compile
+                )
             )
     return "\n".join(lines)
 
@@ -123,6 +158,9 @@ def main() -> None:
     ap.add_argument("--readme", action="store_true", help="write the README table too")
     ap.add_argument("--table", action="store_true", help="only re-render the saved table")
     ap.add_argument("--extra", action="append", default=[], help="LABEL=PATH: older code")
+    ap.add_argument(
+        "--env", action="append", default=[], help="LABEL=VAR=VALUE: this code, VAR=VALUE set"
+    )
     ap.add_argument(
         "--methods", nargs="+", default=None, help="ENERGY:METHOD pairs (default: all four)"
     )
@@ -143,21 +181,30 @@ def main() -> None:
                 f"--methods {bad}: each must be one of {[':'.join(m) for m in METHODS]}"
             )
         methods = tuple(tuple(p) for p in pairs)
-    if not args.extra:
-        raise SystemExit('`--extra "LABEL=PATH"`: the older code to compare against')
+    if not args.extra and not args.env:
+        raise SystemExit(
+            '`--extra "LABEL=PATH"` or `--env "LABEL=VAR=VALUE"`: what to compare against'
+        )
 
-    variants = {"this commit": None}
+    variants: dict = {"this commit": (None, {})}
     for item in args.extra:
         label, path = item.split("=", 1)
         if not Path(path, "diffmesh").is_dir():
             raise SystemExit(f"--extra {item!r}: {path!r} has no diffmesh package")
-        variants[label] = path
+        variants[label] = (path, {})
+    for item in args.env:
+        parts = item.split("=", 2)
+        if len(parts) != 3 or not parts[0] or not parts[1]:
+            raise SystemExit(f"--env {item!r}: expected LABEL=VAR=VALUE")
+        variants[parts[0]] = (None, {parts[1]: parts[2]})
+    xla: dict = {}
+    compile_s: dict = {}
     runs: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(args.repeats):
             for n in args.sizes:
-                for label, path in variants.items():
-                    env = dict(os.environ)
+                for label, (path, extra_env) in variants.items():
+                    env = dict(os.environ, **extra_env)
                     env["JAX_COMPILATION_CACHE_DIR"] = os.path.join(tmp, label.replace(" ", "_"))
                     if path:
                         env = first_on_path(env, path)
@@ -184,9 +231,12 @@ def main() -> None:
                     want = Path(path or ROOT, "diffmesh").resolve()
                     if Path(got["source"]).resolve().parent != want:
                         raise SystemExit(f"{label}: imported {got['source']}, not {want}")
+                    xla[label] = got.get("xla")
                     for r in got["methods"]:
                         key = (n, r["energy"], r["method"], label)
                         runs.setdefault(key, []).extend(r["ms"])
+                        # the first repeat compiles; later ones read the variant's cache
+                        compile_s.setdefault(key, r.get("compile_s"))
     rows = [
         dict(
             n=n,
@@ -195,6 +245,7 @@ def main() -> None:
             code=label,
             ms=[round(v, 4) for v in ms],
             median_ms=round(statistics.median(ms), 4),
+            compile_s=_rounded(compile_s.get((n, energy, method, label))),
         )
         for (n, energy, method, label), ms in runs.items()
     ]
@@ -204,6 +255,8 @@ def main() -> None:
         chunks=args.chunks,
         repeats=args.repeats,
         extra=args.extra,
+        env=args.env,
+        xla=xla,
         methods=methods,
         tag=args.tag,
     )

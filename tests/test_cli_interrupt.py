@@ -27,9 +27,14 @@ import diffmesh._cli as cli
 from diffmesh._cli import main
 
 
-# a run that does not end by itself for a minute: the relative-change test never fires
+# a run that does not end by itself for minutes. No tolerance alone keeps a run going (the
+# relative-change test is floored at 4 ulps): 80 vertices converged after 137 iterations,
+# 2.3 s with the compile, which ended the run before the first plain progress line (at
+# most one per 5 s) whenever the compile took under 5 s. 3,000 vertices from the random
+# start, no warm start, were still moving after 18,375 iterations and 120 s (measured)
 LONG = [
-    "mesh.n=80",
+    "mesh.n=3000",
+    "solver.warm_start=0",
     "solver.max_steps=100000",
     "solver.rtol=1e-300",
     "solver.chunk=5",
