@@ -80,6 +80,23 @@ def extra_flags(meta: dict) -> str:
     return "".join(f' --extra "{e.split("=", 1)[0]}=..."' for e in meta.get("extra") or ())
 
 
+def env_variants(items) -> dict[str, dict[str, str]]:
+    """`--env "LABEL=VAR=VALUE"` arguments as `{label: {VAR: VALUE}}` (this code, run with
+    one more environment variable); exits naming a malformed one."""
+    out = {}
+    for item in items:
+        parts = item.split("=", 2)
+        if len(parts) != 3 or not parts[0] or not parts[1]:
+            raise SystemExit(f"--env {item!r}: expected LABEL=VAR=VALUE")
+        out[parts[0]] = {parts[1]: parts[2]}
+    return out
+
+
+def env_flags(meta: dict) -> str:
+    """The `--env` arguments of a run, as its caption shows them."""
+    return "".join(f' --env "{e}"' for e in meta.get("env") or ())
+
+
 def first_on_path(env: dict, path: str) -> dict:
     """`env` with `path` first on `PYTHONPATH`."""
     return dict(env, PYTHONPATH=os.pathsep.join(filter(None, [path, env.get("PYTHONPATH")])))

@@ -14,7 +14,10 @@ Variants, alternated run by run so that they share the machine's load:
   (pyproject.toml pins `ml_dtypes<0.7`);
 - `--extra "LABEL=PATHS"` (repeatable): `python -m diffmesh` with PATHS first on
   `PYTHONPATH`, for instance a worktree of an older commit and the ml_dtypes folder: the
-  code before a change, measured in the same run.
+  code before a change, measured in the same run;
+- `--env "LABEL=VAR=VALUE"` (repeatable): the default with one more environment
+  variable, for instance `DIFFMESH_XLA_DEFAULTS=0` (without the compiler flag `import
+  diffmesh` adds, `diffmesh/_compiler.py`).
 
 Each run's `metrics.json` is read back: the final energy and smallest angle of every run
 are recorded, so that a faster variant is seen to give the same mesh.
@@ -42,7 +45,16 @@ from pathlib import Path
 # the shared helpers beside this script (`benchmarks/_readme.py`), also when a test
 # loads the script by its path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _readme import extra_flags, first_on_path, measured_on, replace_section, run_meta, save  # noqa: E402
+from _readme import (  # noqa: E402
+    env_flags,
+    env_variants,
+    extra_flags,
+    first_on_path,
+    measured_on,
+    replace_section,
+    run_meta,
+    save,
+)
 
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -77,7 +89,7 @@ def one_run(cmd: list[str], env: dict, out: Path) -> dict:
     return row
 
 
-def variants(alt_site: str | None, extra=()) -> dict[str, tuple[list[str], dict]]:
+def variants(alt_site: str | None, extra=(), env=()) -> dict[str, tuple[list[str], dict]]:
     """`{label: (command, environment)}`."""
     base = dict(os.environ)
     for k in ("DIFFMESH_JAX_CACHE", "DIFFMESH_TRACE_CACHE", "JAX_COMPILATION_CACHE_DIR"):
@@ -96,6 +108,8 @@ def variants(alt_site: str | None, extra=()) -> dict[str, tuple[list[str], dict]
     for item in extra:
         label, paths = item.split("=", 1)
         out[label] = ([sys.executable, "-m", "diffmesh"], first_on_path(base, paths))
+    for label, extra_env in env_variants(env).items():
+        out[label] = (cmd, dict(base, **extra_env))
     return out
 
 
@@ -105,8 +119,8 @@ def _version_in(site: str) -> str:
     return found[0].name[len("ml_dtypes-") : -len(".dist-info")] if found else "(unknown)"
 
 
-def measure(n_cold: int, n_warm: int, alt_site: str | None, extra=()) -> list[dict]:
-    envs = variants(alt_site, extra)
+def measure(n_cold: int, n_warm: int, alt_site: str | None, extra=(), env=()) -> list[dict]:
+    envs = variants(alt_site, extra, env)
     runs = {(name, mode): [] for name in envs for mode in ("cold", "warm")}
     with tempfile.TemporaryDirectory(prefix="bench-default-job-") as tmp:
         tmp = Path(tmp)
@@ -164,6 +178,7 @@ def table(doc: dict) -> str:
         f"{meta['warm']}"
         + (" --alt-site DIR" if meta.get("alt_site") else "")
         + extra_flags(meta)
+        + env_flags(meta)
         + "`; one process per run, wall time from start to exit; median (min-max) of the "
         "runs. The `--extra` rows run `python -m diffmesh run` with their folders first on "
         "`PYTHONPATH`.",
@@ -203,6 +218,9 @@ def main() -> None:
     ap.add_argument("--warm", type=int, default=8, help="warm runs per variant")
     ap.add_argument("--alt-site", help="a folder put first on PYTHONPATH for a third variant")
     ap.add_argument("--extra", action="append", default=[], help="LABEL=PATHS: another variant")
+    ap.add_argument(
+        "--env", action="append", default=[], help="LABEL=VAR=VALUE: the default, VAR=VALUE set"
+    )
     ap.add_argument("--readme", action="store_true", help="write the README table too")
     ap.add_argument("--table", action="store_true", help="only re-render the README table")
     args = ap.parse_args()
@@ -210,7 +228,7 @@ def main() -> None:
     if args.table:
         replace_section("default_job", table(json.loads(RESULTS.read_text())))
         return
-    rows = measure(args.cold, args.warm, args.alt_site, args.extra)
+    rows = measure(args.cold, args.warm, args.alt_site, args.extra, args.env)
     meta = run_meta(
         python=platform.python_version(),
         command=" ".join(command()) + " run output_dir=... -q",
@@ -218,6 +236,7 @@ def main() -> None:
         warm=args.warm,
         alt_site=args.alt_site,
         extra=args.extra,
+        env=args.env,
         versions=_versions(),
     )
     save(RESULTS, dict(meta=meta, rows=rows), "default_job", table, args.readme)

@@ -39,7 +39,15 @@ from pathlib import Path
 # the shared helpers beside this script (`benchmarks/_readme.py`), also when a test
 # loads the script by its path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _readme import extra_flags, first_on_path, measured_on, run_meta, save  # noqa: E402
+from _readme import (  # noqa: E402
+    env_flags,
+    env_variants,
+    extra_flags,
+    first_on_path,
+    measured_on,
+    run_meta,
+    save,
+)
 
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -114,7 +122,7 @@ def table(doc: dict) -> str:
         )
         + ("" if meta.get("tag", "iteration_ab") == "iteration_ab" else f" --tag {meta['tag']}")
         + extra_flags(meta)
-        + "".join(f' --env "{e}"' for e in meta.get("env") or ())
+        + env_flags(meta)
         + "`; median ms per iteration over every chunk of every repeat (all chunks in the "
         "file)"
         + (
@@ -192,11 +200,8 @@ def main() -> None:
         if not Path(path, "diffmesh").is_dir():
             raise SystemExit(f"--extra {item!r}: {path!r} has no diffmesh package")
         variants[label] = (path, {})
-    for item in args.env:
-        parts = item.split("=", 2)
-        if len(parts) != 3 or not parts[0] or not parts[1]:
-            raise SystemExit(f"--env {item!r}: expected LABEL=VAR=VALUE")
-        variants[parts[0]] = (None, {parts[1]: parts[2]})
+    for label, extra_env in env_variants(args.env).items():
+        variants[label] = (None, extra_env)
     xla: dict = {}
     compile_s: dict = {}
     runs: dict = {}

@@ -31,19 +31,26 @@ def _fresh_import(**env) -> tuple[dict, str]:
     return status, flags
 
 
-def test_a_fresh_process_gets_the_flag_and_the_opt_out_keeps_it_away():
+def test_a_fresh_process_gets_the_flag():
+    # one real process for what `import diffmesh` does before any backend exists
     status, flags = _fresh_import()
     assert status["applied"] and status["reason"] == "added"
     assert flags.split() == [FLAG]
-    status, flags = _fresh_import(DIFFMESH_XLA_DEFAULTS="off")
-    assert not status["applied"] and status["reason"] == "opted out"
-    assert flags == ""
+
+
+def test_the_users_flags_and_opt_out_are_respected(monkeypatch):
+    monkeypatch.setattr(_compiler, "_backends_initialised", lambda: False)
+    for off in ("0", "off", "False", " no "):
+        env = {"DIFFMESH_XLA_DEFAULTS": off}
+        assert _compiler.apply_xla_defaults(env)["reason"] == "opted out"
+        assert "XLA_FLAGS" not in env
     # the user's own flags are kept, and their own choice of this flag wins
-    status, flags = _fresh_import(XLA_FLAGS="--xla_cpu_enable_fast_math=false")
-    assert flags.split() == ["--xla_cpu_enable_fast_math=false", FLAG]
-    status, flags = _fresh_import(XLA_FLAGS="--xla_cpu_use_fusion_emitters=true")
-    assert status["reason"] == "already in XLA_FLAGS"
-    assert flags == "--xla_cpu_use_fusion_emitters=true"
+    env = {"XLA_FLAGS": "--xla_cpu_enable_fast_math=false", "DIFFMESH_XLA_DEFAULTS": "1"}
+    assert _compiler.apply_xla_defaults(env)["applied"]
+    assert env["XLA_FLAGS"].split() == ["--xla_cpu_enable_fast_math=false", FLAG]
+    env = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
+    assert _compiler.apply_xla_defaults(env)["reason"] == "already in XLA_FLAGS"
+    assert env == {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
 
 
 def test_this_process_runs_with_the_flag():
