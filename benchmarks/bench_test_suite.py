@@ -9,7 +9,12 @@ cache is neither used nor touched. Every run is one `pytest` process with its xd
 workers (`-n auto`, as in pyproject.toml); the pass/fail counts are recorded, and a run
 with failures is reported as such, not dropped.
 
-Run:  python benchmarks/bench_test_suite.py --readme      # cold + warm, ~30 min here
+`--env "LABEL=VAR=VALUE"` (repeatable) also runs this code with one more environment
+variable, for instance `DIFFMESH_XLA_DEFAULTS=0` (without the compiler flag `import
+diffmesh` adds), each variant with its own cache folder, the runs alternating.
+
+Run:  python benchmarks/bench_test_suite.py --readme      # cold + warm, ~20 min here
+      python benchmarks/bench_test_suite.py --env "MLIR emitters=DIFFMESH_XLA_DEFAULTS=0" --readme
       python benchmarks/bench_test_suite.py --table       # re-render the README table
 Writes benchmarks/results/test_suite.json.
 """
@@ -41,8 +46,8 @@ WRAP = (
 SUMMARY = re.compile(r"^(?:=+ )?(.*\d+ (?:passed|failed|error).*) in ([0-9.]+)s")
 
 
-def run_suite(cache: str, extra: list[str]) -> dict:
-    env = dict(os.environ, DIFFMESH_TEST_JAX_CACHE=cache)
+def run_suite(cache: str, extra: list[str], extra_env=None) -> dict:
+    env = dict(os.environ, **(extra_env or {}), DIFFMESH_TEST_JAX_CACHE=cache)
     t0 = time.perf_counter()
     proc = subprocess.run(
         [
@@ -75,23 +80,39 @@ def run_suite(cache: str, extra: list[str]) -> dict:
         "failures": [ln for ln in proc.stdout.splitlines() if ln.startswith(("FAILED", "ERROR"))],
         "cache_files": sum(1 for _ in Path(cache).iterdir()) if Path(cache).is_dir() else 0,
         "peak_rss_mib": round(int(peak[-1]) / 1024) if peak else None,
+        # what the run's processes started with (`import diffmesh` may add its flag)
+        "xla_flags": env.get("XLA_FLAGS", ""),
+        "diffmesh_xla_defaults": env.get("DIFFMESH_XLA_DEFAULTS", "on"),
     }
 
 
 def table(doc: dict) -> str:
+    # files before 2026-12-23 evening have one variant and no `variant` key
+    variants = any("variant" in r for r in doc["runs"])
     rows = [
-        "| cache | wall (s) | passed | failed | exit code | cache files after "
+        ("| variant " if variants else "")
+        + "| cache | wall (s) | passed | failed | exit code | cache files after "
         "| peak RSS of one process (MiB) |",
-        "|---|---|---|---|---|---|---|",
+        ("|---" if variants else "") + "|---|---|---|---|---|---|---|",
     ]
     for r in doc["runs"]:
         rows.append(
-            f"| {r['cache']} | {r['wall_s']:.0f} | {r.get('passed', 0)} | {r.get('failed', 0)} "
+            (f"| {r.get('variant', 'this commit')} " if variants else "")
+            + f"| {r['cache']} | {r['wall_s']:.0f} | {r.get('passed', 0)} | {r.get('failed', 0)} "
             f"| {r['exit_code']} | {r['cache_files']} | {r.get('peak_rss_mib') or '-'} |"
         )
     head = (
         f"`python -m pytest` at commit {doc['commit']}, {doc['date']}, on {doc['machine']} "
         f"({doc['cpus']} CPUs, xdist `-n auto`); one run each (a full run takes minutes)."
+        + "".join(
+            f" Variant `{e.split('=', 1)[0]}`: `{e.split('=', 1)[1]}` set."
+            for e in doc.get("env") or ()
+        )
+        + (
+            " The variants' runs alternate: every cold run, then every warm one."
+            if variants
+            else ""
+        )
     )
     return head + "\n\n" + "\n".join(rows)
 
@@ -100,6 +121,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--readme", action="store_true", help="also update benchmarks/README.md")
     ap.add_argument("--table", action="store_true", help="only re-render the README table")
+    ap.add_argument(
+        "--env",
+        action="append",
+        default=[],
+        help="LABEL=VAR=VALUE: also run this code with VAR=VALUE set (its own cache)",
+    )
     ap.add_argument("pytest_args", nargs="*", help="extra pytest arguments (after --)")
     args = ap.parse_args()
     if args.table:
@@ -110,12 +137,17 @@ def main() -> None:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
     ).stdout.strip()
+    from _readme import env_variants  # benchmarks/ is the script's folder on sys.path
+
+    variants = {"this commit": {}, **env_variants(args.env)}
     runs = []
-    with tempfile.TemporaryDirectory(prefix="diffmesh-test-cache-") as cache:
+    with tempfile.TemporaryDirectory(prefix="diffmesh-test-cache-") as tmp:
+        caches = {name: os.path.join(tmp, f"cache-{i}") for i, name in enumerate(variants)}
         for label in ("empty", "warm (filled by the run above)"):
-            r = run_suite(cache, args.pytest_args)
-            runs.append({"cache": label, **r})
-            print(json.dumps(runs[-1]), flush=True)
+            for name, extra_env in variants.items():
+                r = run_suite(caches[name], args.pytest_args, extra_env)
+                runs.append({**({"variant": name} if args.env else {}), "cache": label, **r})
+                print(json.dumps(runs[-1]), flush=True)
     doc = {
         "commit": commit,
         "date": time.strftime("%Y-%m-%d"),
@@ -123,6 +155,7 @@ def main() -> None:
         "processor": platform.processor() or platform.machine(),
         "cpus": os.cpu_count(),
         "pytest_args": args.pytest_args,
+        "env": args.env,
         "runs": runs,
     }
     from diffmesh.io import write_text_atomic

@@ -5,11 +5,12 @@ XLA's CPU backend compiles every fusion of a program to its own LLVM module. Sin
 through the older elemental emitter (`--xla_cpu_use_fusion_emitters=false`). diffmesh's
 programs are hundreds of small elementwise fusions over per-triangle arrays (the fan
 clip, the flip predicates, the fused ODT kernel), and for them the elemental emitter
-compiles in about half the time for the same executable speed: the loop of each method
-at 300 vertices compiled in 2.0-3.3 s against 3.1-5.3 s, and at 10^5 vertices in
-3.0-4.7 s against 4.2-7.4 s (jaxlib 0.10.2, this project's 2-core machine;
-`benchmarks/bench_loop_compile.py` and `benchmarks/bench_iteration_ab.py` keep the
-measured tables). Results agree to round-off (the fixed-point loops bit for bit).
+compiles faster for the same speed per iteration: the loop of each of the four methods
+compiled in 36-45 % less time at 300 vertices and 17-27 % less at 10^5 (3.9-6.0 s
+against 4.7-8.3 s), and the test suite's cold run took 732 s against 938-1,158 s
+(jaxlib 0.10.2 on this project's 2-core machine; benchmarks/README.md, "Compiling with
+the elemental fusion emitter" and "The test suite's wall time"). Results agree to
+round-off (the fixed-point loops bit for bit).
 
 XLA reads `XLA_FLAGS` once, when JAX creates its first backend, so the flag is added to
 the environment at `import diffmesh`, before any array exists, and only:

@@ -61,6 +61,7 @@ RENDERED = {
     "loop_compile": lambda: _module("bench_loop_compile").table(_load("loop_compile.json")),
     "iteration_ab": lambda: _module("bench_iteration_ab").table(_load("iteration_ab.json")),
     "iteration_ab_cvt": lambda: _module("bench_iteration_ab").table(_load("iteration_ab_cvt.json")),
+    "iteration_xla": lambda: _module("bench_iteration_ab").table(_load("iteration_xla.json")),
     "test_compile": lambda: _module("bench_test_compile").table(_load("test_compile.json")),
 }
 NOT_BACKED = "Not backed by a results file"
