@@ -52,10 +52,15 @@ def _jaxlib_version() -> tuple[int, ...] | None:
     return tuple(parts)
 
 
-def _backends_initialised() -> bool:
-    from jax._src import xla_bridge
+def _backends_initialised() -> bool | None:
+    """Whether JAX has created a backend; `None` where this JAX cannot say (the function
+    is private to JAX), and then XLA_FLAGS is left alone."""
+    try:
+        from jax._src import xla_bridge
 
-    return bool(xla_bridge.backends_are_initialized())
+        return bool(xla_bridge.backends_are_initialized())
+    except (ImportError, AttributeError):
+        return None
 
 
 def apply_xla_defaults(environ=None) -> dict:
@@ -68,7 +73,7 @@ def apply_xla_defaults(environ=None) -> dict:
 
     **Returns:** `{"flag", "applied", "reason"}`: `applied` is whether this call added the
     flag; `reason` one of `"added"`, `"opted out"`, `"already in XLA_FLAGS"`, `"backend
-    already initialised"`, `"jaxlib too old"`.
+    already initialised"`, `"cannot tell whether a backend exists"`, `"jaxlib too old"`.
     """
     global _status
     environ = os.environ if environ is None else environ
@@ -81,7 +86,9 @@ def apply_xla_defaults(environ=None) -> dict:
         status = done(False, "opted out")
     elif "xla_cpu_use_fusion_emitters" in flags:
         status = done(False, "already in XLA_FLAGS")
-    elif _backends_initialised():
+    elif (initialised := _backends_initialised()) is None:
+        status = done(False, "cannot tell whether a backend exists")
+    elif initialised:
         status = done(False, "backend already initialised")
     elif (_jaxlib_version() or (0, 0)) < _FIRST_JAXLIB:
         status = done(False, "jaxlib too old")

@@ -69,6 +69,11 @@ def test_no_flag_once_a_backend_exists_or_for_an_old_jaxlib(monkeypatch):
     assert status == dict(flag=FLAG, applied=False, reason="backend already initialised")
     assert env == {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
 
+    monkeypatch.setattr(_compiler, "_backends_initialised", lambda: None)
+    env = {}
+    assert _compiler.apply_xla_defaults(env)["reason"] == "cannot tell whether a backend exists"
+    assert env == {}
+
     monkeypatch.setattr(_compiler, "_backends_initialised", lambda: False)
     monkeypatch.setattr(_compiler, "_jaxlib_version", lambda: (0, 4))
     env = {}
