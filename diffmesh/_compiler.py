@@ -7,10 +7,10 @@ programs are hundreds of small elementwise fusions over per-triangle arrays (the
 clip, the flip predicates, the fused ODT kernel), and for them the elemental emitter
 compiles faster for the same speed per iteration: the loop of each of the four methods
 compiled in 36-45 % less time at 300 vertices and 17-27 % less at 10^5 (3.9-6.0 s
-against 4.7-8.3 s), and the test suite's cold run took 732 s against 938-1,158 s
-(jaxlib 0.10.2 on this project's 2-core machine; benchmarks/README.md, "Compiling with
-the elemental fusion emitter" and "The test suite's wall time"). Results agree to
-round-off (the fixed-point loops bit for bit).
+against 4.7-8.3 s), and the test suite's cold run took 796 s against 1,125 s in the
+same run (jaxlib 0.10.2 on this project's 2-core machine; benchmarks/README.md,
+"Compiling with the elemental fusion emitter" and "The test suite's wall time").
+Results agree to round-off (the fixed-point loops bit for bit).
 
 XLA reads `XLA_FLAGS` once, when JAX creates its first backend, so the flag is added to
 the environment at `import diffmesh`, before any array exists, and only:
