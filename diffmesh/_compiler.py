@@ -31,7 +31,8 @@ from __future__ import annotations
 import os
 
 
-FUSION_EMITTER_FLAG = "--xla_cpu_use_fusion_emitters=false"
+FLAG_NAME = "xla_cpu_use_fusion_emitters"
+FUSION_EMITTER_FLAG = f"--{FLAG_NAME}=false"
 OPT_OUT_VARIABLE = "DIFFMESH_XLA_DEFAULTS"
 _FIRST_JAXLIB = (0, 5)
 
@@ -84,7 +85,7 @@ def apply_xla_defaults(environ=None) -> dict:
     flags = environ.get("XLA_FLAGS", "")
     if environ.get(OPT_OUT_VARIABLE, "").strip().lower() in ("0", "off", "false", "no"):
         status = done(False, "opted out")
-    elif "xla_cpu_use_fusion_emitters" in flags:
+    elif FLAG_NAME in flags:
         status = done(False, "already in XLA_FLAGS")
     elif (initialised := _backends_initialised()) is None:
         status = done(False, "cannot tell whether a backend exists")

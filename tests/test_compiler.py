@@ -59,7 +59,7 @@ def test_this_process_runs_with_the_flag():
     if os.environ.get("DIFFMESH_XLA_DEFAULTS", "").lower() in ("0", "off", "false", "no"):
         assert FLAG not in dm.xla_defaults()["xla_flags"]
     else:
-        assert "xla_cpu_use_fusion_emitters" in dm.xla_defaults()["xla_flags"]
+        assert _compiler.FLAG_NAME in dm.xla_defaults()["xla_flags"]
 
 
 def test_no_flag_once_a_backend_exists_or_for_an_old_jaxlib(monkeypatch):
