@@ -22,11 +22,13 @@ from ._quadrature import quadrature_points
 from ._validate import _quad_degree
 
 
+@eqx.filter_jit
 def triangle_areas(mesh: Mesh) -> Float[Array, " n_triangles"]:
     """Signed area of every triangle (positive when counter-clockwise)."""
     return signed_areas(mesh.points, mesh.triangles)
 
 
+@eqx.filter_jit
 def edge_lengths(mesh: Mesh) -> Float[Array, "n_triangles 3"]:
     """Length of the edge opposite each corner, $\\ell_{tk} = |p_{k+1} - p_{k+2}|$."""
     p0, p1, p2 = triangle_corners(mesh.points, mesh.triangles)
@@ -93,6 +95,7 @@ def count_inverted(mesh: Mesh, *, rtol: float = 1e-12) -> Int[Array, ""]:
     return jnp.sum((det <= rtol * perm) & ~is_padding(mesh.triangles), dtype=jnp.int32)
 
 
+@eqx.filter_jit
 def circumradii(mesh: Mesh) -> Float[Array, " n_triangles"]:
     """Circumradius $R = abc / (4|\\tau|)$ of every triangle."""
     ell = edge_lengths(mesh)
@@ -118,6 +121,7 @@ def power_function(mesh: Mesh, x: Float[ArrayLike, "*batch 2"]) -> Float[Array, 
     return r2 - jnp.sum((x - xc) ** 2, axis=-1)
 
 
+@eqx.filter_jit
 def is_self_centered(mesh: Mesh, *, atol: float = 1e-12) -> Bool[Array, " n_triangles"]:
     """Whether each triangle contains its circumcenter (in 2D: no obtuse angle).
 
@@ -127,6 +131,7 @@ def is_self_centered(mesh: Mesh, *, atol: float = 1e-12) -> Bool[Array, " n_tria
     return jnp.all(angles(mesh) <= jnp.pi / 2 + atol, axis=-1)
 
 
+@eqx.filter_jit
 def min_containment_radius(mesh: Mesh) -> Float[Array, " n_triangles"]:
     """Radius of the smallest disk containing each triangle.
 
@@ -137,11 +142,13 @@ def min_containment_radius(mesh: Mesh) -> Float[Array, " n_triangles"]:
     return jnp.where(is_self_centered(mesh, atol=0.0), circumradii(mesh), 0.5 * longest)
 
 
+@eqx.filter_jit
 def max_min_containment_radius(mesh: Mesh) -> Float[Array, ""]:
     """$\\max_\\tau$ of the min-containment radius; the DT minimises it (Rajan, Theorem 2)."""
     return jnp.max(min_containment_radius(mesh))
 
 
+@eqx.filter_jit
 def weighted_edge_sum(mesh: Mesh) -> Float[Array, ""]:
     """$\\sum_e \\ell_e^2 \\sum_{\\tau \\ni e} |\\tau| = \\sum_\\tau |\\tau| \\sum_{e\\subset\\tau}\\ell_e^2$.
 

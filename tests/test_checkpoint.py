@@ -22,7 +22,7 @@ EVERY = 4
 
 @pytest.fixture(scope="module")
 def mesh():
-    return dm.initial_mesh(dm.unit_square(), 200, seed=0)
+    return dm.initial_mesh(dm.unit_square(), 300, seed=0)
 
 
 def stop_after(n_chunks):
@@ -98,7 +98,7 @@ def test_resume_after_a_warm_start_reads_it_from_the_checkpoint(mesh, tmp_path):
     for steps in (0, STEPS // 2):  # another warm start, or none
         with pytest.raises(ValueError, match="`resume`.*what differs: the warm start"):
             dm.optimize(mesh, "odt", max_steps=STEPS, warm_start=steps, resume=tmp_path)
-    other = dm.initial_mesh(dm.unit_square(), 200, seed=1)
+    other = dm.initial_mesh(dm.unit_square(), 300, seed=1)
     with pytest.raises(ValueError, match="`resume`.*starting mesh"):
         dm.optimize(other, "odt", **warm, resume=tmp_path)
 
@@ -133,7 +133,7 @@ def checkpoint(mesh, tmp_path_factory):
 def test_a_checkpoint_of_another_run_is_refused(mesh, checkpoint, change, match):
     kwargs = {"energy": "odt", "max_steps": STEPS, **change}
     if kwargs.pop("mesh_seed", None):
-        mesh = dm.initial_mesh(dm.unit_square(), 200, seed=1)
+        mesh = dm.initial_mesh(dm.unit_square(), 300, seed=1)
     with pytest.raises(
         ValueError, match="`resume`: the checkpoint .* different run; what differs: .*" + match
     ):
@@ -193,7 +193,7 @@ def test_a_failed_write_leaves_the_last_checkpoint_whole(mesh, tmp_path, monkeyp
     assert saved_k(path, mesh, "odt") == EVERY
 
 
-SMALL = ["mesh.n=200", f"solver.max_steps={STEPS}", "solver.chunk=2", "output.figures=false"]
+SMALL = ["mesh.n=300", f"solver.max_steps={STEPS}", "solver.chunk=2", "output.figures=false"]
 
 
 def test_cli_checkpoints_and_resumes(tmp_path, capsys, monkeypatch):

@@ -142,7 +142,7 @@ def test_evaluate_fast_equals_reference(mesh, energy):
     ],
 )
 def test_runs_fast_equal_reference(energy, method):
-    start = dm.initial_mesh(dm.unit_square(), 250, kind="random", seed=2)
+    start = dm.initial_mesh(dm.unit_square(), 300, kind="random", seed=2)
     kw = dict(domain=dm.unit_square(), max_steps=10, rtol=1e-14)
     a = dm.optimize(start, energy, method, **kw)
     b = dm.optimize(start, energy, method, fast=False, reorder=False, **kw)

@@ -17,7 +17,9 @@ import diffmesh as dm
 from diffmesh import VertexKind as K
 
 
-N = 200
+# the size of the other loop tests' starts (test_optimize, test_checkpoint, test_fast):
+# one shape, so their loops that share a configuration share one compiled program
+N = 300
 MAX_STEPS = 150
 DOMAIN = dm.unit_square()
 FLIP_RTOL = internal.DEFAULT_RTOL
@@ -63,10 +65,11 @@ PARAMS = [
     pytest.param(e, m, id=f"{e}-{m}", marks=[pytest.mark.slow] if (e, m) in SLOW else [])
     for e, m in RUNS
 ]
-# Configurations that must converge (rtol = 1e-10) within MAX_STEPS at N = 200: the
-# quasi-Newton methods and nonlinear CG on ODT took 49-106 steps when measured.
-# The robust (default) nonlinear CG does not: measured 150 steps, gradient reduced 1e4x
-# (optimistix's own, robust=False, converged in under 150).
+# Configurations that must converge (rtol = 1e-10) within MAX_STEPS at N = 300: the
+# quasi-Newton methods on ODT took 61 (L-BFGS) and 63 (BFGS) steps when measured
+# (49-106 at N = 200, before the start was shared with tests/test_optimize.py's size).
+# The robust (default) nonlinear CG does not: measured 150 steps at both sizes
+# (optimistix's own, robust=False, converged in under 150 at N = 200).
 MUST_CONVERGE = {("odt", "lbfgs"), ("odt", "bfgs")}
 
 
@@ -226,7 +229,7 @@ def test_nonlinear_cg_and_gradient_descent_are_different_algorithms(flip):
     """Polak-Ribiere+ CG takes beta = max(0, g.(g - g_prev) / |g_prev|^2), so it follows
     steepest descent exactly (same Armijo search) at every step where beta clips to 0
     (what made the two `flip="never"` histories of experiments/results/full/
-    convergence.json bit-identical at N = 2000). Here (N = 200) beta > 0 at some
+    convergence.json bit-identical at N = 2000). Here (N = 300) beta > 0 at some
     accepted step, so the iterates must differ; a silent fallback of one method onto the
     other would make them equal."""
     options = {} if flip == "every" else {"flip": "never"}

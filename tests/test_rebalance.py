@@ -93,7 +93,7 @@ def test_each_side_gets_the_hexagonal_count(per_side, seed):
 
 def test_a_balanced_start_is_left_alone():
     sq = dm.unit_square()
-    start = dm.initial_mesh(sq, 400, seed=3)
+    start = dm.initial_mesh(sq, 300, seed=3)
     out, rec = rebalance_boundary(start, sq)
     assert out is start
     assert rec["to_interior"] == rec["to_boundary"] == 0
