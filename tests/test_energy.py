@@ -382,10 +382,14 @@ def _fan_polygon_cases():
 @pytest.mark.parametrize("n, rho, mode", list(_fan_polygon_cases()))
 def test_cvt_fan_equals_polygon(n, rho, mode):
     """The fast path against the reference: same masses, centroids, energy terms and
-    gradients (both exact: closed form or quadrature of degree 4 on a cubic)."""
+    gradients (both exact: closed form or quadrature of degree 4 on a cubic).
+
+    The fan algorithm by name: `"auto"` would compile the polygon fallback into every
+    program (its `lax.cond`), the reference this test compares it with; `"auto"` is
+    tested by the default-energy tests below and in the loops."""
     mesh = square_mesh(n, 100 + n)
     domain = dm.unit_square() if mode == "clipped" else None
-    fan = dm.CVTEnergy(rho=rho, domain=domain)
+    fan = dm.CVTEnergy(rho=rho, domain=domain, algorithm="fan")
     ref = dm.CVTEnergy(rho=rho, domain=domain, algorithm="polygon")
     _, m1, c1, e1 = fan.terms(mesh.points, mesh)
     _, m2, c2, e2 = ref.terms(mesh.points, mesh)
