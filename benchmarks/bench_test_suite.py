@@ -33,6 +33,12 @@ import time
 from pathlib import Path
 
 
+# the shared helpers beside this script (`benchmarks/_readme.py`), also when a test
+# loads the script by its path
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _readme import env_variants  # noqa: E402
+
+
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "test_suite.json"
 # runs pytest as its child and prints the peak resident set of its largest descendant
@@ -105,8 +111,9 @@ def table(doc: dict) -> str:
         f"`python -m pytest` at commit {doc['commit']}, {doc['date']}, on {doc['machine']} "
         f"({doc['cpus']} CPUs, xdist `-n auto`); one run each (a full run takes minutes)."
         + "".join(
-            f" Variant `{e.split('=', 1)[0]}`: `{e.split('=', 1)[1]}` set."
-            for e in doc.get("env") or ()
+            f" Variant `{label}`: `{var}={value}` set."
+            for label, extra_env in env_variants(doc.get("env") or ()).items()
+            for var, value in extra_env.items()
         )
         + (
             " The variants' runs alternate: every cold run, then every warm one."
@@ -137,8 +144,6 @@ def main() -> None:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
     ).stdout.strip()
-    from _readme import env_variants  # benchmarks/ is the script's folder on sys.path
-
     variants = {"this commit": {}, **env_variants(args.env)}
     runs = []
     with tempfile.TemporaryDirectory(prefix="diffmesh-test-cache-") as tmp:

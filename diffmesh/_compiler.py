@@ -64,6 +64,12 @@ def _backends_initialised() -> bool | None:
         return None
 
 
+def opted_out(environ) -> bool:
+    """Whether `environ` sets `OPT_OUT_VARIABLE` to `0`, `off`, `false` or `no` (any case,
+    spaces around allowed)."""
+    return environ.get(OPT_OUT_VARIABLE, "").strip().lower() in ("0", "off", "false", "no")
+
+
 def apply_xla_defaults(environ=None) -> dict:
     """Add `FUSION_EMITTER_FLAG` to `XLA_FLAGS` where it is safe and useful (see the module
     docstring); called once by `import diffmesh`.
@@ -83,7 +89,7 @@ def apply_xla_defaults(environ=None) -> dict:
         return dict(flag=FUSION_EMITTER_FLAG, applied=applied, reason=reason)
 
     flags = environ.get("XLA_FLAGS", "")
-    if environ.get(OPT_OUT_VARIABLE, "").strip().lower() in ("0", "off", "false", "no"):
+    if opted_out(environ):
         status = done(False, "opted out")
     elif FLAG_NAME in flags:
         status = done(False, "already in XLA_FLAGS")

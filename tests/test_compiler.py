@@ -56,7 +56,7 @@ def test_the_users_flags_and_opt_out_are_respected(monkeypatch):
 def test_this_process_runs_with_the_flag():
     # the suite runs what users run: the flag is in force in every worker (set at this
     # worker's import of diffmesh, or inherited from the controller's)
-    if os.environ.get("DIFFMESH_XLA_DEFAULTS", "").lower() in ("0", "off", "false", "no"):
+    if _compiler.opted_out(os.environ):
         assert FLAG not in dm.xla_defaults()["xla_flags"]
     else:
         assert _compiler.FLAG_NAME in dm.xla_defaults()["xla_flags"]
