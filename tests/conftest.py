@@ -2,13 +2,15 @@
 
 Warnings are errors (pyproject.toml). The jaxtyping import hook checks the shape
 annotations of every public function at call time with beartype (with PEP 484's numeric
-tower, so an `int` is accepted where a `float` is annotated).
+tower, so an `int` is accepted where a `float` is annotated). Programs compile at LLVM
+optimisation level 0 (`_compile_level_flag`), with a persistent cache (`_test_cache_dir`).
 """
 
 import os
 from pathlib import Path
 
 import jax
+import pytest
 from beartype import BeartypeConf, beartype
 from jaxtyping import install_import_hook
 
@@ -57,6 +59,42 @@ if _CACHE is not None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
+
+LEVEL_VARIABLE = "DIFFMESH_TEST_XLA_OPT_LEVEL"
+LEVEL_FLAG = "xla_backend_optimization_level"
+
+
+def _compile_level_flag(environ) -> str | None:
+    """The XLA flag of the LLVM optimisation level the suite compiles at: level 0 unless
+    `DIFFMESH_TEST_XLA_OPT_LEVEL` names another (0-3), or `default` for what users get
+    (XLA's own level, 2: no flag); `None` too where `XLA_FLAGS` already names a level
+    (the user's, or the controller's for an xdist worker).
+
+    The level is LLVM's, for the machine code of each compiled program: the programs
+    themselves (what JAX traces and XLA's HLO passes make of it) are the ones users
+    run. Compilation is most of a cold run, and LLVM's optimisation most of that: the
+    suite took 443 s with an empty cache at level 0 against 701-716 s at level 2
+    (benchmarks/README.md, "The test suite's wall time"; 2 cores), and a warm run
+    about the same (280 s against 286 s). tests/test_compiler.py checks that the
+    loops give users' results at this level.
+    """
+    if LEVEL_FLAG in environ.get("XLA_FLAGS", ""):
+        return None
+    value = environ.get(LEVEL_VARIABLE, "0").strip().lower()
+    if value == "default":
+        return None
+    if value not in ("0", "1", "2", "3"):
+        raise pytest.UsageError(f"{LEVEL_VARIABLE} must be 0, 1, 2, 3 or default, got {value!r}")
+    return f"--{LEVEL_FLAG}={value}"
+
+
+# before any backend exists: XLA reads its flags once, at the first; the tests'
+# subprocesses inherit them (and JAX keys cache entries by XLA_FLAGS, so the levels'
+# entries stay apart)
+_level_flag = _compile_level_flag(os.environ)
+if _level_flag is not None:
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_level_flag}".strip()
+
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_numpy_dtype_promotion", "strict")
@@ -68,8 +106,6 @@ with install_import_hook("diffmesh", "conftest.typechecker"):
 
 
 import gc  # noqa: E402
-
-import pytest  # noqa: E402
 
 
 _RSS_BUDGET_BYTES = 3 * 1024**3

@@ -1,4 +1,5 @@
-"""The XLA CPU flag `import diffmesh` adds (diffmesh/_compiler.py): when, and when not."""
+"""The XLA CPU flag `import diffmesh` adds (diffmesh/_compiler.py): when, and when not. And
+the suite's own compile level (tests/conftest.py): the loops give users' results at it."""
 
 import json
 import os
@@ -6,6 +7,8 @@ import subprocess
 import sys
 
 import jax
+import numpy as np
+import pytest
 
 import diffmesh as dm
 from diffmesh import _compiler
@@ -84,3 +87,60 @@ def test_no_flag_once_a_backend_exists_or_for_an_old_jaxlib(monkeypatch):
     assert env == {"XLA_FLAGS": FLAG}
     # a dict environment is not the process's: what `import diffmesh` did is unchanged
     assert dm.xla_defaults()["reason"] != "jaxlib too old"
+
+
+LEVEL = "xla_backend_optimization_level"
+# test_methods' start and runs (their programs are shared), reported as JSON
+_LOOPS = """
+import json, numpy as np, diffmesh as dm
+
+def run_loops():
+    domain = dm.unit_square()
+    mesh = dm.initial_mesh(domain, 300, kind="random", seed=3)
+    out = {}
+    for energy, method in (("odt", "odt-fixed-point"), ("cvt", "lbfgs")):
+        s = dm.optimize(mesh, energy, method, domain=domain, max_steps=150, warm_start=0)
+        out[energy] = dict(
+            points=np.asarray(s.mesh.points).tolist(),
+            triangles=np.asarray(s.mesh.triangles).tolist(),
+            n_steps=int(s.n_steps),
+            energy=float(s.history["energy"][int(s.n_steps)]),
+            min_angle=float(dm.min_angle(s.mesh)),
+        )
+    return out
+
+if __name__ == "__main__":
+    print(json.dumps(run_loops()))
+"""
+
+
+def test_the_suites_compile_level_gives_users_results():
+    """The suite compiles at LLVM optimisation level 0 (tests/conftest.py); users at
+    XLA's default. The ODT fixed point and CVT L-BFGS from test_methods' start, run here
+    and in a process at users' level (no level flag), end on the same triangles, the ODT
+    points to round-off, the CVT run within its stopping tolerance (measured: 8e-16 in
+    the ODT points; 143 against 144 L-BFGS steps, energies 7e-11 apart)."""
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    users = " ".join(f for f in flags if not f.startswith(f"--{LEVEL}="))
+    run = subprocess.run(
+        [sys.executable, "-c", _LOOPS],
+        env=dict(os.environ, XLA_FLAGS=users),
+        capture_output=True,
+        text=True,
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    theirs = json.loads(run.stdout.strip().splitlines()[-1])
+    namespace = {"__name__": "loops"}
+    exec(_LOOPS, namespace)
+    ours = namespace["run_loops"]()
+    for energy in ("odt", "cvt"):
+        a, b = ours[energy], theirs[energy]
+        assert a["triangles"] == b["triangles"], energy
+        assert abs(a["n_steps"] - b["n_steps"]) <= 3, energy
+        assert a["energy"] == pytest.approx(b["energy"], rel=1e-8), energy
+        assert abs(a["min_angle"] - b["min_angle"]) <= 1e-4, energy
+    gap = np.abs(np.asarray(ours["odt"]["points"]) - np.asarray(theirs["odt"]["points"]))
+    assert gap.max() <= 1e-12
+    # and this process compiled at the suite's level, not users'
+    if os.environ.get("DIFFMESH_TEST_XLA_OPT_LEVEL", "0").strip() == "0":
+        assert f"--{LEVEL}=0" in flags
