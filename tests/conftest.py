@@ -73,9 +73,9 @@ def _compile_level_flag(environ) -> str | None:
     The level is LLVM's, for the machine code of each compiled program: the programs
     themselves (what JAX traces and XLA's HLO passes make of it) are the ones users
     run. Compilation is most of a cold run, and LLVM's optimisation most of that: the
-    suite took 443 s with an empty cache at level 0 against 701-716 s at level 2
-    (benchmarks/README.md, "The test suite's wall time"; 2 cores), and a warm run
-    about the same (280 s against 286 s). tests/test_compiler.py checks that the
+    suite took 435 s with an empty cache at level 0 against 695 s at level 2, in one
+    run of benchmarks/bench_test_suite.py on 2 cores (benchmarks/README.md, "The test
+    suite's wall time"); a warm run took 298 s against 277 s, its code being slower. tests/test_compiler.py checks that the
     loops give users' results at this level.
     """
     if LEVEL_FLAG in environ.get("XLA_FLAGS", ""):

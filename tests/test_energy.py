@@ -341,19 +341,21 @@ print(abs(float(mass.sum()) - 1.5 * 3**0.5) / (1.5 * 3**0.5))
 """
 
 
-def test_polygon_cvt_gradient_stays_finite_when_xla_fuses_it_differently():
+@pytest.mark.parametrize("level", ["0", "2"])
+def test_polygon_cvt_gradient_stays_finite_when_xla_fuses_it_differently(level):
     """The polygon algorithm's gradient, compiled by XLA CPU at optimisation level 0
-    (other fusions, as another backend's compiler might choose), is finite and is the
-    seed's $2 m_i (p_i - c_i)$. It was NaN in the rows of a whole side of hull sites: the
-    derivative of the rays' length went through a max whose ties the recompiled
-    comparison no longer found. And the fan's cells on a hexagon partition it (their
-    masses sum to its area $3\\sqrt3/2$); a boundary vertex's cell lost 8.6e-5 of mass
-    when its side test, computed twice, came out with two signs."""
+    (other fusions, as another backend's compiler might choose) and at users' level 2
+    (the suite compiles at 0, tests/conftest.py), is finite and is the seed's
+    $2 m_i (p_i - c_i)$. It was NaN at level 0 in the rows of a whole side of hull
+    sites: the derivative of the rays' length went through a max whose ties the
+    recompiled comparison no longer found. And the fan's cells on a hexagon partition it
+    (their masses sum to its area $3\\sqrt3/2$); a boundary vertex's cell lost 8.6e-5
+    of mass when its side test, computed twice, came out with two signs."""
     import os
     import subprocess
     import sys
 
-    env = dict(os.environ, XLA_FLAGS="--xla_backend_optimization_level=0")
+    env = dict(os.environ, XLA_FLAGS=f"--xla_backend_optimization_level={level}")
     out = subprocess.run(
         [sys.executable, "-c", _FUSED_ELSEWHERE], env=env, capture_output=True, text=True
     )
