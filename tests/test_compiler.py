@@ -141,6 +141,7 @@ def test_the_suites_compile_level_gives_users_results():
         assert abs(a["min_angle"] - b["min_angle"]) <= 1e-4, energy
     gap = np.abs(np.asarray(ours["odt"]["points"]) - np.asarray(theirs["odt"]["points"]))
     assert gap.max() <= 1e-12
-    # and this process compiled at the suite's level, not users'
-    if os.environ.get("DIFFMESH_TEST_XLA_OPT_LEVEL", "0").strip() == "0":
-        assert f"--{LEVEL}=0" in flags
+    # and this process compiled at a level of its own (tests/conftest.py's, or the user's
+    # XLA_FLAGS'), unless the suite was asked to compile as users do
+    if os.environ.get("DIFFMESH_TEST_XLA_OPT_LEVEL", "0").strip().lower() != "default":
+        assert any(f.startswith(f"--{LEVEL}=") for f in flags)
