@@ -76,7 +76,8 @@ def _compile_level_flag(environ) -> str | None:
     suite took 435 s with an empty cache at level 0 against 695 s at level 2, in one
     run of benchmarks/bench_test_suite.py on 2 cores (benchmarks/README.md, "The test
     suite's wall time"); a warm run took 298 s against 277 s, its code being slower.
-    tests/test_compiler.py checks that the loops give users' results at this level.
+    tests/test_compiler.py checks that XLA makes the same optimised HLO at this level
+    and that the loops give users' results at it.
     """
     if LEVEL_FLAG in environ.get("XLA_FLAGS", ""):
         return None

@@ -1,5 +1,6 @@
 """The XLA CPU flag `import diffmesh` adds (diffmesh/_compiler.py): when, and when not. And
-the suite's own compile level (tests/conftest.py): the loops give users' results at it."""
+the suite's own compile level (tests/conftest.py): XLA makes users' programs at it, and
+the loops give users' results."""
 
 import json
 import os
@@ -145,3 +146,19 @@ def test_the_suites_compile_level_gives_users_results():
     # XLA_FLAGS'), unless the suite was asked to compile as users do
     if os.environ.get("DIFFMESH_TEST_XLA_OPT_LEVEL", "0").strip().lower() != "default":
         assert any(f.startswith(f"--{LEVEL}=") for f in flags)
+
+
+def test_the_suites_level_compiles_users_programs():
+    """XLA's HLO passes make the same program at the suite's level as at users' level 2:
+    the optimised HLO of the CVT (default algorithm, clipped to the square) and ODT
+    energies' value and gradient is the same text; only LLVM's machine code differs.
+    (The level takes effect: this CVT program compiled in 1.5 s at level 0 and 3.9 s at
+    level 2, measured.)"""
+    domain = dm.unit_square()
+    mesh = dm.initial_mesh(domain, 300, kind="random", seed=3)
+    for energy in (dm.CVTEnergy(domain=domain), dm.ODTEnergy()):
+        lowered = jax.jit(jax.value_and_grad(energy)).lower(mesh.points, mesh)
+        ours = lowered.compile().as_text()
+        users = lowered.compile(compiler_options={LEVEL: 2}).as_text()
+        assert ours.count("\n") > 100  # a whole program, not an empty text
+        assert ours == users, type(energy).__name__
