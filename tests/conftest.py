@@ -3,7 +3,7 @@
 Warnings are errors (pyproject.toml). The jaxtyping import hook checks the shape
 annotations of every public function at call time with beartype (with PEP 484's numeric
 tower, so an `int` is accepted where a `float` is annotated). Programs compile at LLVM
-optimisation level 0 (`_compile_level_flag`), with a persistent cache (`_test_cache_dir`).
+optimisation level 0 (`_compile_level`), with a persistent cache (`_test_cache_dir`).
 """
 
 import os
@@ -64,11 +64,11 @@ LEVEL_VARIABLE = "DIFFMESH_TEST_XLA_OPT_LEVEL"
 LEVEL_FLAG = "xla_backend_optimization_level"
 
 
-def _compile_level_flag(environ) -> str | None:
-    """The XLA flag of the LLVM optimisation level the suite compiles at: level 0 unless
-    `DIFFMESH_TEST_XLA_OPT_LEVEL` names another (0-3), or `default` for what users get
-    (XLA's own level, 2: no flag); `None` too where `XLA_FLAGS` already names a level
-    (the user's, or the controller's for an xdist worker).
+def _compile_level(environ) -> str | None:
+    """The LLVM optimisation level the suite compiles at (XLA's `LEVEL_FLAG`): 0 unless
+    `DIFFMESH_TEST_XLA_OPT_LEVEL` names another (0-3); `None` for `default`, what users
+    get (XLA's own level, 2: no flag), and where `XLA_FLAGS` already names a level (the
+    user's, or the controller's for an xdist worker).
 
     The level is LLVM's, for the machine code of each compiled program: the programs
     themselves (what JAX traces and XLA's HLO passes make of it) are the ones users
@@ -86,15 +86,23 @@ def _compile_level_flag(environ) -> str | None:
         return None
     if value not in ("0", "1", "2", "3"):
         raise pytest.UsageError(f"{LEVEL_VARIABLE} must be 0, 1, 2, 3 or default, got {value!r}")
-    return f"--{LEVEL_FLAG}={value}"
+    return value
+
+
+def xla_flags_at_level(flags: str, level: str | None) -> str:
+    """`flags` (an `XLA_FLAGS` value) with its LLVM optimisation level set to `level`, or
+    with none (`None`: XLA's own, users' level); its other flags kept. For the tests that
+    start a Python process at another level than the suite's."""
+    kept = [f for f in flags.split() if not f.startswith(f"--{LEVEL_FLAG}=")]
+    return " ".join(kept + ([] if level is None else [f"--{LEVEL_FLAG}={level}"]))
 
 
 # before any backend exists: XLA reads its flags once, at the first; the tests'
 # subprocesses inherit them (and JAX keys cache entries by XLA_FLAGS, so the levels'
 # entries stay apart)
-_level_flag = _compile_level_flag(os.environ)
-if _level_flag is not None:
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_level_flag}".strip()
+_level = _compile_level(os.environ)
+if _level is not None:
+    os.environ["XLA_FLAGS"] = xla_flags_at_level(os.environ.get("XLA_FLAGS", ""), _level)
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")

@@ -10,6 +10,7 @@ import sys
 import jax
 import numpy as np
 import pytest
+from conftest import LEVEL_FLAG, LEVEL_VARIABLE, xla_flags_at_level
 
 import diffmesh as dm
 from diffmesh import _compiler
@@ -90,7 +91,6 @@ def test_no_flag_once_a_backend_exists_or_for_an_old_jaxlib(monkeypatch):
     assert dm.xla_defaults()["reason"] != "jaxlib too old"
 
 
-LEVEL = "xla_backend_optimization_level"
 # test_methods' start and runs (their programs are shared), reported as JSON
 _LOOPS = """
 import json, numpy as np, diffmesh as dm
@@ -121,11 +121,10 @@ def test_the_suites_compile_level_gives_users_results():
     and in a process at users' level (no level flag), end on the same triangles, the ODT
     points to round-off, the CVT run within its stopping tolerance (measured: 8e-16 in
     the ODT points; 143 against 144 L-BFGS steps, energies 7e-11 apart)."""
-    flags = os.environ.get("XLA_FLAGS", "").split()
-    users = " ".join(f for f in flags if not f.startswith(f"--{LEVEL}="))
+    flags = os.environ.get("XLA_FLAGS", "")
     run = subprocess.run(
         [sys.executable, "-c", _LOOPS],
-        env=dict(os.environ, XLA_FLAGS=users),
+        env=dict(os.environ, XLA_FLAGS=xla_flags_at_level(flags, None)),
         capture_output=True,
         text=True,
     )
@@ -144,8 +143,8 @@ def test_the_suites_compile_level_gives_users_results():
     assert gap.max() <= 1e-12
     # and this process compiled at a level of its own (tests/conftest.py's, or the user's
     # XLA_FLAGS'), unless the suite was asked to compile as users do
-    if os.environ.get("DIFFMESH_TEST_XLA_OPT_LEVEL", "0").strip().lower() != "default":
-        assert any(f.startswith(f"--{LEVEL}=") for f in flags)
+    if os.environ.get(LEVEL_VARIABLE, "0").strip().lower() != "default":
+        assert any(f.startswith(f"--{LEVEL_FLAG}=") for f in flags.split())
 
 
 def test_the_suites_level_compiles_users_programs():
@@ -159,6 +158,6 @@ def test_the_suites_level_compiles_users_programs():
     for energy in (dm.CVTEnergy(domain=domain), dm.ODTEnergy()):
         lowered = jax.jit(jax.value_and_grad(energy)).lower(mesh.points, mesh)
         ours = lowered.compile().as_text()
-        users = lowered.compile(compiler_options={LEVEL: 2}).as_text()
+        users = lowered.compile(compiler_options={LEVEL_FLAG: 2}).as_text()
         assert ours.count("\n") > 100  # a whole program, not an empty text
         assert ours == users, type(energy).__name__

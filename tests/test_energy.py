@@ -355,7 +355,9 @@ def test_polygon_cvt_gradient_stays_finite_when_xla_fuses_it_differently(level):
     import subprocess
     import sys
 
-    env = dict(os.environ, XLA_FLAGS=f"--xla_backend_optimization_level={level}")
+    from conftest import xla_flags_at_level
+
+    env = dict(os.environ, XLA_FLAGS=xla_flags_at_level(os.environ.get("XLA_FLAGS", ""), level))
     out = subprocess.run(
         [sys.executable, "-c", _FUSED_ELSEWHERE], env=env, capture_output=True, text=True
     )
